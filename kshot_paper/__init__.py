@@ -1,0 +1,16 @@
+"""kshot_paper: K-shot meta-RL with a contextual SAC critic (reference reproduction).
+
+Importing the package silences MuJoCo's deprecation warnings (otherwise MuJoCo appends them
+to a ``MUJOCO_LOG.TXT`` in the current directory) and registers the paper's four benchmarks
+with gymnasium under the ``kshot_paper/`` namespace.
+"""
+
+from kshot_paper._mujoco_quiet import silence_mujoco_warnings
+
+silence_mujoco_warnings()
+
+__version__ = "0.1.0"
+
+from kshot_paper import envs as _envs  # noqa: E402  (registration needs the silenced MuJoCo)
+
+_envs.register_all()
