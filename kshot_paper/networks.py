@@ -68,7 +68,7 @@ class ContextEncoder(nn.Module):
         return z, z.clone()
 
     def step(self, obs, act, rew, next_obs, state: LSTMState) -> tuple[torch.Tensor, LSTMState]:
-        """Encode one transition per task: inputs ``[B, ·]``; returns c_{t+1} ``[B, C]`` and state."""
+        """Encode one transition per task (inputs ``[B, ·]``); returns c_{t+1} ``[B, C]``, state."""
         x = torch.relu(self.embed(self.transition(obs, act, rew, next_obs)))
         x = x.unsqueeze(1)
         out, state = self.lstm(x, state)
