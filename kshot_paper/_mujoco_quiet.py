@@ -12,8 +12,14 @@ import mujoco
 
 _seen: set[str] = set()
 
+# Known and harmless: gymnasium's HalfCheetah/Ant XML uses the deprecated attribute; the masses
+# it produces are still the documented ones. Dropped instead of warned about on every make().
+KNOWN_HARMLESS = ("'settotalmass' is deprecated",)
+
 
 def _to_python_warning(message: str) -> None:
+    if any(k in message for k in KNOWN_HARMLESS):
+        return
     if message not in _seen:
         _seen.add(message)
         warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)

@@ -64,7 +64,9 @@ class ContextEncoder(nn.Module):
 
     def initial_state(self, batch: int, device=None) -> LSTMState:
         """Zero hidden and cell state for ``batch`` new tasks (so c_0 = 0)."""
-        z = torch.zeros(1, batch, self.context_dim, device=device)
+        weight = self.embed.weight  # the state lives where, and in the dtype, the module does
+        device = weight.device if device is None else device
+        z = torch.zeros(1, batch, self.context_dim, device=device, dtype=weight.dtype)
         return z, z.clone()
 
     def step(self, obs, act, rew, next_obs, state: LSTMState) -> tuple[torch.Tensor, LSTMState]:
