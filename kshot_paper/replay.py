@@ -1,0 +1,122 @@
+"""The replay buffer D of Algorithm 1, holding whole task sequences.
+
+One entry is everything one task produced in one iteration — its K trial episodes followed by
+its test episode — stored as the valid transitions in time order (padding only at the end), so
+that the *current* encoder can recompute the contexts over the whole sequence (eq. 9 needs
+c_t = enc(τ_{1:t-1}) and c_{t+1} = enc(τ_{1:t})).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from kshot_paper.sampler import Phase
+
+
+def concat_phases(*phases: Phase) -> dict[str, torch.Tensor]:
+    """Concatenate phases of the same N tasks along time; adds an ``episode_end`` flag."""
+    keys = ("obs", "act", "rew", "next_obs", "valid", "terminated")
+    out = {k: torch.cat([getattr(p, k) for p in phases], dim=1) for k in keys}
+    ends = []
+    for p in phases:
+        end = torch.zeros(p.n_tasks, p.episodes, p.horizon, dtype=torch.bool)
+        v = p.valid.view(p.n_tasks, p.episodes, p.horizon)
+        # the last valid slot of each episode
+        last = v.long().cumsum(-1).argmax(-1, keepdim=True)
+        end.scatter_(-1, last, True)
+        ends.append((end & v).view(p.n_tasks, -1))
+    out["episode_end"] = torch.cat(ends, dim=1)
+    return out
+
+
+class SequenceReplay:
+    """A ring buffer of task sequences, each at most ``max_len`` transitions long."""
+
+    FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "episode_end")
+
+    def __init__(self, capacity: int, max_len: int, obs_dim: int, act_dim: int, task_dim: int):
+        if capacity < 1:
+            raise ValueError(f"replay capacity must be >= 1 sequence, got {capacity}")
+        self.capacity, self.max_len = capacity, max_len
+        self.obs = np.zeros((capacity, max_len, obs_dim), np.float32)
+        self.act = np.zeros((capacity, max_len, act_dim), np.float32)
+        self.rew = np.zeros((capacity, max_len), np.float32)
+        self.next_obs = np.zeros((capacity, max_len, obs_dim), np.float32)
+        self.terminated = np.zeros((capacity, max_len), bool)
+        self.episode_end = np.zeros((capacity, max_len), bool)
+        self.task = np.zeros((capacity, task_dim), np.float32)
+        self.lengths = np.zeros(capacity, np.int64)
+        self.size = 0
+        self.cursor = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, seqs: dict[str, torch.Tensor], task_features: np.ndarray) -> None:
+        """Add N sequences (``[N, T, ·]`` with a ``valid`` mask), compacting out invalid slots."""
+        valid = seqs["valid"].numpy()
+        for i in range(valid.shape[0]):
+            idx = np.flatnonzero(valid[i])
+            k, n = self.cursor, len(idx)
+            if n > self.max_len:
+                raise ValueError(f"sequence of {n} transitions exceeds max_len={self.max_len}")
+            for name in self.FIELDS:
+                arr = getattr(self, name)
+                arr[k] = 0
+                arr[k, :n] = seqs[name][i].numpy()[idx]
+            self.task[k] = task_features[i]
+            self.lengths[k] = n
+            self.cursor = (k + 1) % self.capacity
+            self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """``batch`` whole sequences drawn uniformly with replacement, tensors ``[B, L, ·]``."""
+        if self.size == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        idx = rng.integers(0, self.size, size=batch)
+        out = {name: torch.from_numpy(getattr(self, name)[idx]) for name in self.FIELDS}
+        out["task"] = torch.from_numpy(self.task[idx])
+        out["lengths"] = torch.from_numpy(self.lengths[idx])
+        out["mask"] = torch.arange(self.max_len)[None] < out["lengths"][:, None]
+        return out
+
+    def nbytes(self) -> int:
+        return sum(getattr(self, n).nbytes for n in (*self.FIELDS, "task", "lengths"))
+
+    def state_dict(self) -> dict:
+        fill = self.size
+        state = {n: getattr(self, n)[:fill].copy() for n in (*self.FIELDS, "task", "lengths")}
+        state.update(size=self.size, cursor=self.cursor)
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        fill = state["size"]
+        for n in (*self.FIELDS, "task", "lengths"):
+            getattr(self, n)[:fill] = state[n]
+        self.size, self.cursor = state["size"], state["cursor"]
+
+
+def bootstrap_inputs(
+    batch: dict[str, torch.Tensor], across_episodes: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The state to bootstrap V̂ from, and the not-done flag, for every stored transition.
+
+    Within an episode the next state is s_{t+1}. At the end of a trial episode, with
+    ``across_episodes`` the task's sequence is treated as one MDP (as RL² does): the bootstrap
+    state is the next episode's first state, so a trial state is credited with what the agent
+    later earns on the same task — the signal that makes exploring worth it. Without it an
+    episode end is a truncation and bootstraps from its own final state. Only a termination
+    (Ant's unhealthy state) that is not followed by another episode cuts the bootstrap.
+    """
+    boot = batch["next_obs"].clone()
+    not_done = (~batch["terminated"]).float()
+    if across_episodes:
+        lengths = batch["lengths"]
+        pos = torch.arange(boot.shape[1])[None]
+        has_next = pos < (lengths[:, None] - 1)
+        cross = batch["episode_end"] & has_next
+        shifted = torch.roll(batch["obs"], shifts=-1, dims=1)
+        boot = torch.where(cross.unsqueeze(-1), shifted, boot)
+        not_done = torch.where(cross, torch.ones_like(not_done), not_done)
+    return boot, not_done

@@ -1,0 +1,388 @@
+"""Algorithm 1 (K-shot meta-RL) end to end, and the references that share its code path.
+
+:func:`train` is the paper's loop; each line calls one method of :class:`KShotTrainer` named
+after a step of Algorithm 1::
+
+    sample N tasks                       -> sample_tasks
+    sample K trajectories with μ_θ       -> sample_trials          (line 5)
+    θ'_i = U(θ, D̂_i) by eq. (17)          -> adapt                  (line 6)
+    run the adapted policy               -> run_adapted            (line 7)
+    meta-gradient of J^{K-shot}, θ step  -> meta_update            (lines 8, 12)
+    L^Q, L^V steps for ψ, η, φ           -> critic_update          (lines 9-10, 13-15)
+    η' ← (1 − δ) η' + δ η                -> inside critic_update   (line 16)
+
+The references run through the same methods: ``adaptation=none`` skips the gradient step
+(θ' = θ, context only), ``adaptation=score`` adapts with eq. (12), ``method=oracle`` replaces
+the LSTM context by the true task's features (and does not adapt), ``method=random`` acts
+uniformly and learns nothing. Every method uses the same environment-step budget per iteration:
+N·(K + 1)·H.
+"""
+
+from __future__ import annotations
+
+import math
+import random as pyrandom
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from kshot_paper import adaptation as adapt_eqs
+from kshot_paper import objectives
+from kshot_paper.envs.tasks import BENCHMARKS, make_env, meta_split
+from kshot_paper.networks import (
+    ContextEncoder,
+    QNetwork,
+    SquashedGaussianPolicy,
+    ValueNetwork,
+    soft_update,
+)
+from kshot_paper.replay import SequenceReplay, bootstrap_inputs, concat_phases
+from kshot_paper.sampler import (
+    EncoderContext,
+    OracleContext,
+    Phase,
+    run_phase,
+    uniform_random_actor,
+)
+
+
+class ConfigError(ValueError):
+    """A config value is not allowed; the message names the key, the value and what is allowed."""
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss or a parameter became NaN or infinite; the message says where."""
+
+
+CHOICES = {
+    "benchmark": tuple(BENCHMARKS),
+    "method": ("kshot", "oracle", "random"),
+    "adaptation": ("reparam", "score", "none"),
+    "outer_estimator": ("critic", "reinforce"),
+}
+POSITIVE_INTS = ("trials", "horizon", "n_tasks", "n_iterations", "critic_updates",
+                 "batch_sequences", "replay_capacity", "eval_every", "n_eval_tasks",
+                 "checkpoint_every", "context_dim", "embed_dim", "torch_threads")
+NONNEG_FLOATS = ("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
+                 "max_grad_norm", "explore_weight", "reward_scale")
+
+
+def validate_config(cfg: dict) -> None:
+    """Reject a bad config before any work starts (one error naming key, value and allowed)."""
+    for key, allowed in CHOICES.items():
+        if cfg[key] not in allowed:
+            raise ConfigError(f"{key}={cfg[key]!r} is not allowed; choose one of {list(allowed)}")
+    for key in POSITIVE_INTS:
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{key}={v!r} is not allowed; it must be an integer >= 1")
+    for key in NONNEG_FLOATS:
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            raise ConfigError(f"{key}={v!r} is not allowed; it must be a finite number >= 0")
+    for key in ("gamma", "delta"):
+        v = cfg[key]
+        if not isinstance(v, int | float) or not math.isfinite(v) or not 0 <= v <= 1:
+            raise ConfigError(f"{key}={v!r} is not allowed; it must be a number in [0, 1]")
+    hidden = cfg["hidden"]
+    if not hidden or not all(isinstance(h, int) and h >= 1 for h in hidden):
+        raise ConfigError(f"hidden={hidden!r} is not allowed; give a list of positive widths")
+    if cfg["method"] != "kshot" and cfg["adaptation"] != "none":
+        raise ConfigError(f"adaptation={cfg['adaptation']!r} is not allowed with "
+                          f"method={cfg['method']!r}; the references use adaptation='none'")
+    if not isinstance(cfg["env_kwargs"], dict):
+        raise ConfigError(f"env_kwargs={cfg['env_kwargs']!r} is not allowed; give a dict")
+
+
+@dataclass
+class Rngs:
+    """Every source of randomness of a run, so a checkpoint can restore all of them."""
+
+    np: np.random.Generator
+    torch: torch.Generator
+
+    @classmethod
+    def from_seed(cls, seed: int) -> Rngs:
+        pyrandom.seed(seed)
+        torch.manual_seed(seed)
+        return cls(np.random.default_rng(seed), torch.Generator().manual_seed(seed))
+
+    def state_dict(self) -> dict:
+        return {"python": pyrandom.getstate(), "numpy": self.np.bit_generator.state,
+                "torch_global": torch.get_rng_state(), "torch": self.torch.get_state()}
+
+    def load_state_dict(self, s: dict) -> None:
+        pyrandom.setstate(s["python"])
+        self.np.bit_generator.state = s["numpy"]
+        torch.set_rng_state(s["torch_global"])
+        self.torch.set_state(s["torch"])
+
+
+def check_finite(where: str, **values: torch.Tensor) -> None:
+    for name, v in values.items():
+        if not torch.isfinite(v).all():
+            raise NonFiniteError(f"non-finite {name} in {where}")
+
+
+class KShotTrainer:
+    """Networks, optimizers, replay buffer and environments of one run; one method per step."""
+
+    def __init__(self, cfg: dict):
+        validate_config(cfg)
+        self.cfg = cfg
+        torch.set_num_threads(cfg["torch_threads"])
+        self.rngs = Rngs.from_seed(cfg["seed"])
+        self.bench = BENCHMARKS[cfg["benchmark"]]
+        self.train_tasks, self.test_tasks = meta_split(cfg["benchmark"])
+        self.envs = [self._make_env() for _ in range(cfg["n_tasks"])]
+        self.eval_envs = [self._make_env() for _ in range(cfg["n_eval_tasks"])]
+        env = self.envs[0]
+        self.obs_dim = env.observation_space.shape[0]
+        self.act_dim = env.action_space.shape[0]
+        self.task_dim = env.unwrapped.task_feature_dim
+        self.oracle = cfg["method"] == "oracle"
+        ctx_dim = self.task_dim if self.oracle else cfg["context_dim"]
+        hidden = tuple(cfg["hidden"])
+        low, high = env.action_space.low, env.action_space.high
+        self.action_low, self.action_high = low, high
+        self.encoder = ContextEncoder(self.obs_dim, self.act_dim, cfg["context_dim"],
+                                      cfg["embed_dim"])
+        self.policy = SquashedGaussianPolicy(self.obs_dim, ctx_dim, self.act_dim, low, high,
+                                             hidden)
+        self.q_net = QNetwork(self.obs_dim, self.act_dim, ctx_dim, hidden)
+        self.v_net = ValueNetwork(self.obs_dim, ctx_dim, hidden)
+        self.v_target = ValueNetwork(self.obs_dim, ctx_dim, hidden)
+        self.v_target.load_state_dict(self.v_net.state_dict())
+        self.v_target.requires_grad_(False)
+        self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg["policy_lr"])
+        self.critic_opt = torch.optim.Adam(
+            [*self.q_net.parameters(), *self.v_net.parameters()], lr=cfg["critic_lr"])
+        self.encoder_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg["encoder_lr"])
+        seq_len = (cfg["trials"] + 1) * cfg["horizon"]
+        self.replay = SequenceReplay(cfg["replay_capacity"], seq_len, self.obs_dim,
+                                     self.act_dim, self.task_dim)
+        self.iteration = 0
+        self.env_steps = 0
+
+    def _make_env(self):
+        return make_env(self.cfg["benchmark"], horizon=self.cfg["horizon"],
+                        disable_env_checker=True, **self.cfg["env_kwargs"])
+
+    # -- pieces shared by training and evaluation -------------------------------------------
+    def _noise(self, n: int) -> torch.Tensor:
+        return torch.randn(n, self.act_dim, generator=self.rngs.torch)
+
+    def _context_source(self, envs, tasks):
+        if self.oracle:
+            feats = np.stack([envs[0].unwrapped.task_features(t) for t in tasks])
+            return OracleContext(torch.as_tensor(feats, dtype=torch.float32))
+        return EncoderContext(self.encoder)
+
+    def _actor(self, params=None, deterministic=False) -> Callable:
+        """μ_θ (``params=None``) or the N adapted policies θ'_i (stacked ``params``)."""
+        if self.cfg["method"] == "random":
+            return uniform_random_actor(self.action_low, self.action_high, self.rngs.torch)
+
+        def act(obs, ctx, eps):
+            eps = torch.zeros_like(eps) if deterministic else eps
+            if params is None:
+                return self.policy(obs, ctx, eps)
+            out = adapt_eqs.batched_policy(self.policy, params, obs[:, None], ctx[:, None],
+                                           eps[:, None])
+            return tuple(x[:, 0] for x in out)
+
+        return act
+
+    def _seeds(self, episodes: int, n: int) -> np.ndarray:
+        return self.rngs.np.integers(0, 2**31 - 1, size=(episodes, n))
+
+    # -- Algorithm 1, one method per line ----------------------------------------------------
+    def sample_tasks(self, n: int) -> list[dict]:
+        """Line 4: T_i ~ P(T), drawn from the meta-training tasks."""
+        idx = self.rngs.np.integers(0, len(self.train_tasks), size=n)
+        return [self.train_tasks[i] for i in idx]
+
+    def sample_trials(self, envs, tasks, deterministic=False):
+        """Line 5: K trajectories per task with μ_θ, the context carried across episodes."""
+        source = self._context_source(envs, tasks)
+        context, state = source.initial(len(envs))
+        phase, state, context = run_phase(
+            envs, self._actor(deterministic=deterministic), source, state, context,
+            self.cfg["trials"], self.cfg["horizon"], self._seeds(self.cfg["trials"], len(envs)),
+            tasks, self._noise)
+        return phase, (source, state, context)
+
+    def adapt(self, trial: Phase, create_graph: bool | None = None) -> dict[str, torch.Tensor]:
+        """Line 6: θ'_i = U(θ, D̂_i) by eq. (17) (or eq. (12)) on exactly the K·H trial states."""
+        n = trial.n_tasks
+        theta = dict(self.policy.named_parameters())
+        if self.cfg["adaptation"] == "none":
+            return {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in theta.items()}
+        estimator = self.cfg["adaptation"]
+        noise = trial.eps if estimator == "reparam" else trial.pre_tanh
+        first_order = self.cfg["first_order"] if create_graph is None else not create_graph
+        adapted = adapt_eqs.adapt_tasks(
+            self.policy, self.q_net, trial.obs, trial.context, noise,
+            inner_lr=self.cfg["inner_lr"], alpha_temp=self.cfg["alpha_temp"],
+            estimator=estimator, first_order=first_order, mask=trial.valid)
+        check_finite(f"the adaptation step θ' (eq. {'17' if estimator == 'reparam' else '12'})",
+                     **{f"θ'[{k}]": v.detach() for k, v in adapted.items()})
+        return adapted
+
+    def run_adapted(self, envs, params, carry, deterministic=False, seeds=None):
+        """Line 7: one test episode per task with θ'_i, the context continuing from the trials."""
+        source, state, context = carry
+        seeds = self._seeds(1, len(envs)) if seeds is None else seeds
+        detached = {k: v.detach() for k, v in params.items()}
+        phase, _, _ = run_phase(envs, self._actor(detached, deterministic), source, state,
+                                context, 1, self.cfg["horizon"], seeds, None, self._noise)
+        return phase
+
+    def meta_update(self, params, trial: Phase, test: Phase) -> dict[str, float]:
+        """Lines 8 and 12: ∇_θ J^{K-shot}(θ) through θ' (eq. 5), then θ ← θ + β·(task mean)."""
+        cfg = self.cfg
+        if cfg["outer_estimator"] == "critic":
+            j_meta = adapt_eqs.critic_meta_objective(
+                params, self.policy, self.q_net, test.obs, test.context, test.eps,
+                cfg["alpha_temp"], mask=test.valid)
+        else:
+            j_meta = adapt_eqs.reinforce_meta_objective(
+                params, self.policy, test.obs, test.context, test.pre_tanh,
+                test.returns_to_go(), mask=test.valid)
+        objective = j_meta
+        j_explore = torch.zeros(())
+        if cfg["explore_weight"] > 0:
+            theta = dict(self.policy.named_parameters())
+            stacked = {k: v.unsqueeze(0).expand(trial.n_tasks, *v.shape) for k, v in theta.items()}
+            j_explore = adapt_eqs.critic_meta_objective(
+                stacked, self.policy, self.q_net, trial.obs, trial.context, trial.eps,
+                cfg["alpha_temp"], mask=trial.valid)
+            objective = objective + cfg["explore_weight"] * j_explore
+        check_finite("the meta-objective (eq. 5/17)", meta_objective=objective)
+        self.policy_opt.zero_grad(set_to_none=True)
+        (-objective).backward()
+        self._clip(self.policy.parameters())
+        self.policy_opt.step()
+        check_finite("θ after the meta-update", **dict(self.policy.named_parameters()))
+        step = sum(((params[k] - v) ** 2).sum(dim=tuple(range(1, v.dim() + 1)))
+                   for k, v in self.policy.named_parameters())
+        return {"loss/meta": -float(j_meta.detach()), "loss/explore": -float(j_explore.detach()),
+                "adapt/step_norm": float(step.detach().sqrt().mean())}
+
+    def critic_update(self) -> dict[str, float]:
+        """Lines 9-10, 13-16: L^Q (eq. 9) for ψ and φ, L^V (eq. 10) for η, soft update of η'."""
+        cfg = self.cfg
+        batch = self.replay.sample(cfg["batch_sequences"], self.rngs.np)
+        mask = batch["mask"]
+        if self.oracle:
+            ctx_all = batch["task"][:, None].expand(-1, mask.shape[1] + 1, -1)
+        else:
+            ctx_all = self.encoder.sequence(batch["obs"], batch["act"], batch["rew"],
+                                            batch["next_obs"], batch["lengths"])
+        c_t, c_next = ctx_all[:, :-1], ctx_all[:, 1:]
+        boot_obs, not_done = bootstrap_inputs(batch, cfg["bootstrap_across_episodes"])
+        q_pred = self.q_net(batch["obs"], batch["act"], c_t)
+        with torch.no_grad():
+            v_next = self.v_target(boot_obs, c_next)
+        loss_q = objectives.q_loss(q_pred, cfg["reward_scale"] * batch["rew"], v_next,
+                                   cfg["gamma"], not_done, mask=mask)
+        c_det = c_t.detach()
+        with torch.no_grad():
+            eps = torch.randn(*batch["act"].shape, generator=self.rngs.torch)
+            new_act, log_prob, _ = self.policy(batch["obs"], c_det, eps)
+            q_new = self.q_net(batch["obs"], new_act, c_det)
+        v_pred = self.v_net(batch["obs"], c_det)
+        loss_v = objectives.value_loss(v_pred, q_new, log_prob, cfg["alpha_temp"], mask=mask)
+        check_finite("the critic update (eqs. 9-10)", loss_q=loss_q, loss_v=loss_v)
+        self.critic_opt.zero_grad(set_to_none=True)
+        self.encoder_opt.zero_grad(set_to_none=True)
+        (loss_q + loss_v).backward()
+        self._clip([*self.q_net.parameters(), *self.v_net.parameters(),
+                    *self.encoder.parameters()])
+        self.critic_opt.step()
+        self.encoder_opt.step()
+        soft_update(self.v_target, self.v_net, cfg["delta"])
+        return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
+
+    def _clip(self, params) -> None:
+        if self.cfg["max_grad_norm"] > 0:
+            torch.nn.utils.clip_grad_norm_(list(params), self.cfg["max_grad_norm"])
+
+    # -- one iteration and the evaluation ----------------------------------------------------
+    def iterate(self) -> dict[str, float]:
+        """One pass of Algorithm 1's outer loop over N tasks."""
+        cfg = self.cfg
+        tasks = self.sample_tasks(cfg["n_tasks"])
+        trial, carry = self.sample_trials(self.envs, tasks)
+        params = self.adapt(trial)
+        test = self.run_adapted(self.envs, params, carry)
+        feats = np.stack([self.envs[0].unwrapped.task_features(t) for t in tasks])
+        self.replay.add(concat_phases(trial, test), feats)
+        self.env_steps += trial.n_steps + test.n_steps
+        metrics: dict[str, float] = {"train/test_return": float(test.episode_returns().mean())}
+        for k, r in enumerate(trial.episode_returns().mean(0).tolist(), start=1):
+            metrics[f"train/trial_return_{k}"] = r
+        if cfg["method"] != "random":
+            metrics.update(self.meta_update(params, trial, test))
+            losses = [self.critic_update() for _ in range(cfg["critic_updates"])]
+            for key in losses[0]:
+                metrics[key] = float(np.mean([m[key] for m in losses]))
+        self.iteration += 1
+        return metrics
+
+    def evaluate(self) -> tuple[dict[str, float], list[dict]]:
+        """Meta-test: K trials, adapt, test with θ' and with the unadapted θ from the same state."""
+        cfg = self.cfg
+        n = cfg["n_eval_tasks"]
+        tasks = [self.test_tasks[i % len(self.test_tasks)] for i in range(n)]
+        trial, carry = self.sample_trials(self.eval_envs, tasks)
+        params = self.adapt(trial, create_graph=False)
+        seeds = self._seeds(1, n)
+        det = cfg["eval_deterministic"]
+        test = self.run_adapted(self.eval_envs, params, carry, det, seeds)
+        theta = {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in self.policy.named_parameters()}
+        test_un = self.run_adapted(self.eval_envs, theta, carry, det, seeds)
+        metrics = {"test/return": float(test.episode_returns().mean()),
+                   "test/return_unadapted": float(test_un.episode_returns().mean())}
+        for k, r in enumerate(trial.episode_returns().mean(0).tolist(), start=1):
+            metrics[f"trial/return_{k}"] = r
+        trajectories = []
+        for i, task in enumerate(tasks):
+            trajectories.append({
+                "task": task,
+                "trials": [_episode(trial, i, e) for e in range(trial.episodes)],
+                "test": _episode(test, i, 0),
+                "test_unadapted": _episode(test_un, i, 0),
+            })
+        return metrics, trajectories
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "iteration": self.iteration, "env_steps": self.env_steps,
+            "encoder": self.encoder.state_dict(), "policy": self.policy.state_dict(),
+            "q_net": self.q_net.state_dict(), "v_net": self.v_net.state_dict(),
+            "v_target": self.v_target.state_dict(),
+            "policy_opt": self.policy_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+            "encoder_opt": self.encoder_opt.state_dict(),
+            "replay": self.replay.state_dict(), "rngs": self.rngs.state_dict(),
+        }
+
+    def load_state_dict(self, s: dict) -> None:
+        self.iteration, self.env_steps = s["iteration"], s["env_steps"]
+        for name in ("encoder", "policy", "q_net", "v_net", "v_target", "policy_opt",
+                     "critic_opt", "encoder_opt", "replay", "rngs"):
+            getattr(self, name).load_state_dict(s[name])
+
+
+def _episode(phase: Phase, task: int, episode: int) -> dict:
+    """One episode of one task as plain lists (observations incl. the last one, rewards)."""
+    sl = slice(episode * phase.horizon, (episode + 1) * phase.horizon)
+    valid = phase.valid[task, sl]
+    obs = phase.obs[task, sl][valid]
+    last = phase.next_obs[task, sl][valid][-1:]
+    return {"obs": torch.cat([obs, last]).tolist(),
+            "rewards": phase.rew[task, sl][valid].tolist(),
+            "return": float(phase.rew[task, sl][valid].sum())}

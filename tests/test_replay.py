@@ -1,0 +1,129 @@
+"""The replay buffer keeps whole task sequences so the current encoder can recompute contexts."""
+
+import numpy as np
+import torch
+
+from kshot_paper.networks import ContextEncoder
+from kshot_paper.replay import SequenceReplay, bootstrap_inputs, concat_phases
+from kshot_paper.sampler import EncoderContext, Phase, run_phase
+
+
+class LineEnv:
+    """A deterministic 1-D env: obs = (position, step); terminates when position > limit."""
+
+    def __init__(self, limit=None):
+        import gymnasium as gym
+
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.limit = limit
+
+    def reset(self, seed=None, options=None):
+        self.x, self.t = float(seed % 7) / 10, 0
+        return np.array([self.x, 0.0], np.float32), {}
+
+    def step(self, a):
+        self.x += float(a[0])
+        self.t += 1
+        term = self.limit is not None and self.x > self.limit
+        return np.array([self.x, self.t], np.float32), self.x, term, False, {}
+
+
+def _phase(envs, encoder, episodes=2, horizon=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    src = EncoderContext(encoder)
+    ctx, state = src.initial(len(envs))
+
+    def act(obs, c, eps):
+        a = torch.tanh(eps)
+        return a, torch.zeros(len(obs)), eps
+
+    seeds = np.arange(episodes * len(envs)).reshape(episodes, len(envs))
+    return run_phase(envs, act, src, state, ctx, episodes, horizon, seeds, None,
+                     lambda n: torch.randn(n, 1, generator=g))
+
+
+def test_sampler_contexts_equal_the_sequence_encoding_of_the_compacted_replay():
+    """What the agent acted on (step path) is what training recomputes (sequence path), also
+    when one task terminates early and its remaining slots are compacted out."""
+    torch.manual_seed(0)
+    enc = ContextEncoder(2, 1, context_dim=4, embed_dim=5)
+    envs = [LineEnv(), LineEnv(limit=0.3), LineEnv()]
+    phase, _, _ = _phase(envs, enc)
+    assert not phase.valid[1].all() and phase.valid[0].all()
+    replay = SequenceReplay(10, phase.obs.shape[1], 2, 1, 1)
+    replay.add(concat_phases(phase), np.zeros((3, 1), np.float32))
+    batch = {k: torch.from_numpy(getattr(replay, k)[:3]) for k in ("obs", "act", "rew",
+                                                                   "next_obs")}
+    lengths = torch.from_numpy(replay.lengths[:3])
+    with torch.no_grad():
+        ctx = enc.sequence(batch["obs"], batch["act"], batch["rew"], batch["next_obs"], lengths)
+    for i in range(3):
+        acted = phase.context[i][phase.valid[i]]
+        torch.testing.assert_close(ctx[i, : lengths[i]], acted, atol=1e-6, rtol=1e-5)
+
+
+def test_compaction_keeps_valid_transitions_in_order_and_zero_pads():
+    enc = ContextEncoder(2, 1, context_dim=3, embed_dim=3)
+    phase, _, _ = _phase([LineEnv(limit=0.2), LineEnv()], enc)
+    replay = SequenceReplay(4, phase.obs.shape[1], 2, 1, 1)
+    replay.add(concat_phases(phase), np.ones((2, 1), np.float32))
+    n0 = int(phase.valid[0].sum())
+    assert replay.lengths[0] == n0 < phase.obs.shape[1]
+    np.testing.assert_array_equal(replay.obs[0, :n0], phase.obs[0][phase.valid[0]].numpy())
+    assert not replay.obs[0, n0:].any()
+
+
+def test_episode_end_marks_the_last_valid_step_of_each_episode():
+    enc = ContextEncoder(2, 1, context_dim=3, embed_dim=3)
+    phase, _, _ = _phase([LineEnv(limit=0.2), LineEnv()], enc, episodes=2, horizon=5)
+    seqs = concat_phases(phase)
+    for i in range(2):
+        v = phase.valid[i].view(2, 5)
+        ends = seqs["episode_end"][i].view(2, 5)
+        for e in range(2):
+            last = int(torch.nonzero(v[e]).max())
+            assert ends[e].nonzero().flatten().tolist() == [last]
+
+
+def test_bootstrap_across_episodes_uses_the_next_episodes_first_state():
+    """Eq. (9)'s V̂(s'|·): within an episode s' = s_{t+1}; at a trial episode's end the task's
+    sequence continues, so the bootstrap state is the next episode's first state."""
+    obs = torch.arange(6.0).view(1, 6, 1)
+    batch = {"obs": obs, "next_obs": obs + 0.5,
+             "terminated": torch.tensor([[False, False, True, False, False, False]]),
+             "episode_end": torch.tensor([[False, False, True, False, False, True]]),
+             "lengths": torch.tensor([6])}
+    boot, not_done = bootstrap_inputs(batch, across_episodes=True)
+    assert boot[0, :, 0].tolist() == [0.5, 1.5, 3.0, 3.5, 4.5, 5.5]
+    assert not_done[0].tolist() == [1, 1, 1, 1, 1, 1]
+    boot, not_done = bootstrap_inputs(batch, across_episodes=False)
+    assert boot[0, :, 0].tolist() == [0.5, 1.5, 2.5, 3.5, 4.5, 5.5]
+    assert not_done[0].tolist() == [1, 1, 0, 1, 1, 1]
+
+
+def test_replay_ring_buffer_overwrites_oldest_and_round_trips_state():
+    replay = SequenceReplay(2, 3, 1, 1, 1)
+    for k in range(3):
+        seqs = {"obs": torch.full((1, 3, 1), float(k)), "act": torch.zeros(1, 3, 1),
+                "rew": torch.zeros(1, 3), "next_obs": torch.zeros(1, 3, 1),
+                "valid": torch.ones(1, 3, dtype=torch.bool),
+                "terminated": torch.zeros(1, 3, dtype=torch.bool),
+                "episode_end": torch.zeros(1, 3, dtype=torch.bool)}
+        replay.add(seqs, np.zeros((1, 1), np.float32))
+    assert len(replay) == 2 and sorted(replay.obs[:, 0, 0].tolist()) == [1.0, 2.0]
+    other = SequenceReplay(2, 3, 1, 1, 1)
+    other.load_state_dict(replay.state_dict())
+    np.testing.assert_array_equal(other.obs, replay.obs)
+    assert other.cursor == replay.cursor
+
+
+def test_returns_to_go_are_per_episode():
+    rew = torch.tensor([[1.0, 2.0, 3.0, 4.0]])
+    ph = Phase(obs=torch.zeros(1, 4, 1), act=torch.zeros(1, 4, 1), rew=rew,
+               next_obs=torch.zeros(1, 4, 1), eps=torch.zeros(1, 4, 1),
+               pre_tanh=torch.zeros(1, 4, 1), context=torch.zeros(1, 4, 1),
+               valid=torch.ones(1, 4, dtype=torch.bool),
+               terminated=torch.zeros(1, 4, dtype=torch.bool), episodes=2, horizon=2)
+    assert ph.returns_to_go().tolist() == [[3.0, 2.0, 7.0, 4.0]]
+    assert ph.episode_returns().tolist() == [[3.0, 7.0]]

@@ -1,0 +1,193 @@
+"""Algorithm 1 end to end at the smoke preset: budgets, references, determinism, resume, faults."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from kshot_paper.checkpoint import CheckpointError, load_checkpoint
+from kshot_paper.train import ex
+from kshot_paper.trainer import ConfigError, KShotTrainer, NonFiniteError
+
+ROOT = Path(__file__).resolve().parents[1]
+QUIET = {"progress": False}
+
+
+def run(*named, **updates):
+    return ex.run(named_configs=list(named), config_updates={**QUIET, **updates},
+                  options={"--loglevel": "ERROR"})
+
+
+@pytest.mark.parametrize("bench", ["nav2d", "cheetah_dir", "cheetah_vel", "ant_dir"])
+def test_each_benchmark_runs_at_smoke_with_the_k_shot_budget(bench):
+    r = run(bench, "smoke")
+    cfg = r.config
+    assert r.status == "COMPLETED"
+    assert isinstance(r.result, float)
+    per_iter = cfg["n_tasks"] * (cfg["trials"] + 1) * cfg["horizon"]
+    steps = r.info["env_steps"]
+    # Ant may terminate early; the others take exactly N·(K+1)·H steps per iteration.
+    if bench == "ant_dir":
+        assert 0 < steps <= cfg["n_iterations"] * per_iter
+    else:
+        assert steps == cfg["n_iterations"] * per_iter
+    assert r.info["adaptation_steps_per_task"] == cfg["trials"] * cfg["horizon"]
+    assert set(r.info["final_eval"]) >= {"test/return", "test/return_unadapted", "trial/return_1"}
+
+
+@pytest.mark.parametrize("named,updates", [
+    ((), {"adaptation": "score"}),
+    ((), {"adaptation": "none"}),
+    ((), {"outer_estimator": "reinforce"}),
+    ((), {"first_order": True}),
+    (("oracle",), {}),
+    (("random",), {}),
+])
+def test_every_reference_runs_through_the_same_loop(named, updates):
+    r = run("nav2d", "smoke", *named, **updates)
+    assert r.status == "COMPLETED" and r.result == r.info["final_eval"]["test/return"]
+
+
+def test_adaptation_none_keeps_theta_and_reparam_moves_it():
+    """θ' = θ for the context-only baseline; eq. (17)'s step changes the policy."""
+    for adaptation, moved in (("none", False), ("reparam", True)):
+        cfg = ex.run(named_configs=["nav2d", "smoke"], config_updates={
+            **QUIET, "adaptation": adaptation, "n_iterations": 1}, options={"--loglevel": "ERROR"}
+        ).config
+        tr = KShotTrainer(dict(cfg))
+        tasks = tr.sample_tasks(cfg["n_tasks"])
+        trial, _ = tr.sample_trials(tr.envs, tasks)
+        # give Q a slope in the action so the soft value has a non-zero gradient
+        params = tr.adapt(trial)
+        theta = dict(tr.policy.named_parameters())
+        diff = max(float((params[k] - v).abs().max()) for k, v in theta.items())
+        assert (diff > 0) == moved
+
+
+def test_same_seed_gives_identical_metrics_and_other_seed_differs():
+    a, b, c = run("nav2d", "smoke", seed=3), run("nav2d", "smoke", seed=3), run("nav2d", "smoke",
+                                                                               seed=4)
+    ma, mb, mc = (r.info["final_eval"] for r in (a, b, c))
+    assert ma == mb
+    assert ma != mc
+
+
+def test_bad_config_is_rejected_before_any_work_with_key_value_and_allowed():
+    cases = {"trials": 0, "horizon": -1, "n_tasks": 0, "benchmark": "pong",
+             "adaptation": "magic", "policy_lr": float("nan"), "critic_lr": -1.0}
+    for key, value in cases.items():
+        with pytest.raises(ConfigError) as err:
+            run("nav2d", "smoke", **{key: value})
+        assert key in str(err.value) and repr(value) in str(err.value)
+
+
+def test_failed_run_is_recorded_as_failed(tmp_path):
+    from sacred.observers import FileStorageObserver
+
+    obs = FileStorageObserver(str(tmp_path))
+    ex.observers.append(obs)
+    try:
+        with pytest.raises(ConfigError):
+            run("nav2d", "smoke", trials=0)
+    finally:
+        ex.observers.remove(obs)
+    record = json.loads(next(tmp_path.glob("*/run.json")).read_text())
+    assert record["status"] == "FAILED"
+    assert "trials=0" in "".join(record["fail_trace"])
+
+
+def test_non_finite_loss_stops_the_run_keeps_last_good_checkpoint_and_fails_the_record(
+        tmp_path, monkeypatch):
+    """A NaN in the critic after iteration 2: the run stops at iteration 3 naming the critic
+    update, the checkpoint of iteration 2 stays, and the record says FAILED."""
+    from sacred.observers import FileStorageObserver
+
+    original = KShotTrainer.iterate
+
+    def poisoned(self):
+        if self.iteration == 2:
+            with torch.no_grad():
+                next(self.q_net.parameters()).fill_(float("nan"))
+        return original(self)
+
+    monkeypatch.setattr(KShotTrainer, "iterate", poisoned)
+    obs = FileStorageObserver(str(tmp_path / "runs"))
+    ex.observers.append(obs)
+    try:
+        with pytest.raises(NonFiniteError, match="non-finite .* in the (critic|meta|adaptation)"):
+            run("nav2d", "smoke", n_iterations=5, checkpoint_every=1, eval_every=10)
+    finally:
+        ex.observers.remove(obs)
+    run_dir = next((tmp_path / "runs").glob("[0-9]*"))
+    record = json.loads((run_dir / "run.json").read_text())
+    assert record["status"] == "FAILED"
+    assert "NonFiniteError" in "".join(record["fail_trace"])
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert state["trainer"]["iteration"] == 2
+    assert all(torch.isfinite(v).all() for v in state["trainer"]["q_net"].values())
+
+
+def test_missing_or_corrupt_checkpoint_gives_a_clear_error_and_writes_nothing(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        run("nav2d", "smoke", resume=str(tmp_path))
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    with pytest.raises(CheckpointError, match="corrupt|not a kshot_paper"):
+        run("nav2d", "smoke", resume=str(tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert (tmp_path / "checkpoint.pt").read_bytes() == b"not a checkpoint"
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    run("nav2d", "smoke", checkpoint_dir=str(tmp_path), n_iterations=1)
+    with pytest.raises(CheckpointError, match="seed"):
+        load_checkpoint(tmp_path, {**torch.load(tmp_path / "checkpoint.pt",
+                                                weights_only=False)["config"], "seed": 99})
+
+
+def _metrics(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def _strip_timestamps(m: dict) -> dict:
+    return {k: {"steps": v["steps"], "values": v["values"]} for k, v in m.items()}
+
+
+def test_kill_and_resume_same_config_matches_uninterrupted(tmp_path):
+    """SIGKILL a run mid-way, resume it from its run directory: metrics identical to a run
+    that was never interrupted (same seed, same config)."""
+    args = ["nav2d", "smoke", "seed=5", "n_iterations=30", "checkpoint_every=2", "eval_every=2",
+            "progress=False"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    py = [sys.executable, "-m", "kshot_paper.train", "-l", "ERROR"]
+    full = tmp_path / "full"
+    subprocess.run([*py, "-F", str(full), "with", *args], check=True, cwd=tmp_path, env=env,
+                   capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*py, "-F", str(killed), "with", *args], cwd=tmp_path, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = killed / "1" / "checkpoint.pt"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if ckpt.exists():
+            it = torch.load(ckpt, weights_only=False)["trainer"]["iteration"]
+            if it >= 2:
+                break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    it = torch.load(ckpt, weights_only=False)["trainer"]["iteration"]
+    assert it < 30, "the run finished before it was killed; make it longer"
+    resumed = tmp_path / "resumed"
+    subprocess.run([*py, "-F", str(resumed), "with", *args, f"resume={killed / '1'}"],
+                   check=True, cwd=tmp_path, env=env, capture_output=True)
+    info = json.loads((resumed / "1" / "info.json").read_text())
+    assert info["resumed_from"]["iteration"] == it
+    assert _strip_timestamps(_metrics(resumed / "1")) == _strip_timestamps(_metrics(full / "1"))
+    assert (resumed / "1" / "eval_trajectories.json").exists()
