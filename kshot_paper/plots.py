@@ -1,0 +1,191 @@
+"""The paper's figures, drawn with seaborn from sacred records (:mod:`kshot_paper.records`).
+
+* :func:`fig2_nav2d_learning_curve` — Fig. 2: test-phase return vs environment steps on the 2D
+  navigation task, seeds as a band, the max score as a line, the references beside it.
+* :func:`fig3_nav2d_exploration` — Fig. 3: the K trial trajectories and the test trajectory on
+  held-out tasks, the four goals (the task's highlighted), the zero-reward area, the quadrants.
+* :func:`fig4_benchmark` — one panel of Fig. 4 for a MuJoCo benchmark.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import seaborn as sns
+from matplotlib.patches import Circle, Polygon
+
+from kshot_paper.records import Record, curves
+
+GOALS = np.array([[2.0, 2.0], [-2.0, 2.0], [-2.0, -2.0], [2.0, -2.0]])
+TRIAL_COLOURS = sns.color_palette("Set2", 8)
+
+
+def save(fig, name: str, figures_dir: str | Path = "figures") -> list[Path]:
+    """Save ``fig`` as ``figures_dir/name.png`` and ``.pdf``; returns the paths."""
+    figures_dir = Path(figures_dir)
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    paths = [figures_dir / f"{name}.png", figures_dir / f"{name}.pdf"]
+    fig.savefig(paths[0], dpi=150, bbox_inches="tight")
+    fig.savefig(paths[1], bbox_inches="tight")
+    return paths
+
+
+def learning_curves(records: list[Record], ax, metric: str = "test/return"):
+    """Mean over seeds with a ±1 std band (seaborn), one line per method."""
+    df = curves(records, metric)
+    if df.empty:
+        ax.text(0.5, 0.5, "no records", ha="center", transform=ax.transAxes)
+        return ax
+    sns.lineplot(data=df, x="env_steps", y="value", hue="method", errorbar="sd", ax=ax,
+                 marker="o", markersize=3)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("test-phase return (held-out tasks)")
+    return ax
+
+
+def fig2_nav2d_learning_curve(records: list[Record], max_score: float):
+    sns.set_theme(style="whitegrid")
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    learning_curves(records, ax)
+    ax.axhline(max_score, color="k", ls="--", lw=1, label=f"max score ({max_score:.2f})")
+    ax.axhline(0.9 * max_score, color="grey", ls=":", lw=1, label="90 % of max score")
+    ax.legend(fontsize=8, loc="lower right")
+    seeds = sorted({r.config.get("seed") for r in records})
+    ax.set_title(f"2D navigation, K={_k(records)} trials × H={_h(records)} steps "
+                 f"(seeds {seeds})")
+    return fig
+
+
+def fig3_nav2d_exploration(record: Record, n_tasks: int = 4):
+    """Trial trajectories (one colour each) and the test trajectory (black) per held-out task."""
+    sns.set_theme(style="white")
+    trajs = (record.trajectories or [])[:n_tasks]
+    fig, axes = plt.subplots(1, max(len(trajs), 1), figsize=(3.3 * max(len(trajs), 1), 3.5),
+                             squeeze=False)
+    for ax, t in zip(axes[0], trajs, strict=False):
+        goal = np.asarray(t["task"]["goal"])
+        ax.add_patch(Polygon([[0.5, 0], [0, 0.5], [-0.5, 0], [0, -0.5]], closed=True,
+                             color="tab:green", alpha=0.25, label="zero-reward area"))
+        ax.axhline(0, color="grey", lw=0.6)
+        ax.axvline(0, color="grey", lw=0.6)
+        for g in GOALS:
+            hit = np.allclose(g, goal)
+            ax.add_patch(Circle(g, 0.25, fill=hit, color="tab:pink", alpha=0.9 if hit else 0.6,
+                                lw=2))
+        for k, ep in enumerate(t["trials"]):
+            xy = np.asarray(ep["obs"])[:, :2]
+            ax.plot(xy[:, 0], xy[:, 1], color=TRIAL_COLOURS[k], lw=1.5,
+                    label=f"trial {k + 1} (R={ep['return']:.2f})")
+        xy = np.asarray(t["test"]["obs"])[:, :2]
+        ax.plot(xy[:, 0], xy[:, 1], color="k", lw=2, label=f"test (R={t['test']['return']:.2f})")
+        ax.set_xlim(-3, 3)
+        ax.set_ylim(-3, 3)
+        ax.set_aspect("equal")
+        ax.set_title(f"goal {goal.tolist()}", fontsize=9)
+        ax.legend(fontsize=6, loc="lower left")
+    fig.suptitle(f"{record.label}: trial phase and test phase on held-out tasks "
+                 f"(run {record.run_id})", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def fig4_benchmark(records: list[Record], benchmark: str):
+    sns.set_theme(style="whitegrid")
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    learning_curves(records, ax)
+    k, h = _k(records), _h(records)
+    ax.set_title(f"{benchmark}: K={k} trials × H={h} steps")
+    ax.text(0.01, 0.98, f"adaptation data per task: {k * h} steps", transform=ax.transAxes,
+            va="top", fontsize=8, bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
+    ax.legend(fontsize=8, loc="lower right")
+    return fig
+
+
+def _k(records):
+    return records[0].config.get("trials") if records else "?"
+
+
+def _h(records):
+    return records[0].config.get("horizon") if records else "?"
+
+
+FIG3_METHODS = {"kshot": ("kshot", "reparam"), "context_only": ("kshot", "none"),
+                "score": ("kshot", "score")}
+
+
+def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
+                 max_score: float | None = None) -> list[Path]:
+    """Every figure of one benchmark from its records; returns the files written.
+
+    nav2d: Fig. 2 and one Fig. 3 per method in :data:`FIG3_METHODS` that has a record (drawn
+    from its lowest seed); MuJoCo: its Fig. 4 panel.
+    """
+    written: list[Path] = []
+    if not records:
+        return written
+    if benchmark == "nav2d":
+        if max_score is None:
+            raise ValueError("nav2d's Fig. 2 needs max_score (kshot_paper.envs.nav2d)")
+        written += save(fig2_nav2d_learning_curve(records, max_score),
+                        "fig2_nav2d_learning_curve", figures_dir)
+        for suffix, key in FIG3_METHODS.items():
+            mine = [r for r in records
+                    if (r.config.get("method"), r.config.get("adaptation")) == key
+                    and r.trajectories]
+            if mine:
+                rec = min(mine, key=lambda r: r.config.get("seed", 0))
+                name = "fig3_nav2d_exploration" + ("" if suffix == "kshot" else f"_{suffix}")
+                written += save(fig3_nav2d_exploration(rec), name, figures_dir)
+    else:
+        written += save(fig4_benchmark(records, benchmark), f"fig4_{benchmark}", figures_dir)
+    plt.close("all")
+    return written
+
+
+def bias_analysis_figure(n_sweep, sigma_df, meta_df, analytic_paper: float | None = None):
+    """Four panels: estimate vs N, variance vs N, bias vs σ, meta-gradient error vs N."""
+    sns.set_theme(style="whitegrid")
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    ax = axes[0, 0]
+    for name, df in n_sweep.groupby("estimator"):
+        line, = ax.plot(df.N, df["mean"], marker="o", label=name)
+        ax.fill_between(df.N, df["mean"] - df.ci95, df["mean"] + df.ci95, alpha=0.25,
+                        color=line.get_color())
+    ax.axhline(n_sweep.analytic.iloc[0], color="k", ls="--", label="(13) analytic (true Hessian)")
+    if analytic_paper is not None:
+        ax.axhline(analytic_paper, color="grey", ls=":", label="(13) as printed")
+    ax.set_xscale("log")
+    ax.set_xlabel("samples N")
+    ax.set_ylabel("second-order term ∇²_θ J")
+    ax.set_title("mean of the N-sample estimate (95 % interval)")
+    ax.legend(fontsize=8)
+    ax = axes[0, 1]
+    sns.lineplot(data=n_sweep, x="N", y="variance", hue="estimator", marker="o", ax=ax)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_title("variance of one N-sample estimate")
+    ax = axes[1, 0]
+    for name, df in sigma_df.groupby("estimator"):
+        ax.errorbar(df.sigma, df.bias, yerr=df.ci95, marker="o", capsize=3, label=name)
+    closed = sigma_df.drop_duplicates("sigma")
+    ax.plot(closed.sigma, closed.closed_form_bias_14, "k--", label="closed-form bias of (14)")
+    ax.axhline(0, color="grey", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_yscale("symlog", linthresh=0.1)
+    ax.set_xlabel("policy σ")
+    ax.set_ylabel("bias vs (13)")
+    ax.set_title("bias as a function of σ")
+    ax.legend(fontsize=8)
+    ax = axes[1, 1]
+    for name, df in meta_df.groupby("step"):
+        ax.errorbar(df.N, df.error, yerr=df.ci95, marker="o", capsize=3, label=name)
+    ax.axhline(0, color="k", ls="--", lw=1, label="true meta-gradient (eq. 4)")
+    ax.set_xscale("log")
+    ax.set_xlabel("samples N in the adaptation step")
+    ax.set_ylabel("meta-gradient error")
+    ax.set_title("one adaptation step: error of ∇_θ J_out(θ')")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,101 @@
+"""Run every notebook through papermill at one preset: ``python -m kshot_paper.reproduce``.
+
+``make reproduce PRESET=smoke|quick|paper`` calls this. Executed notebooks are written beside
+the run records (``runs/<preset>/executed/``), never over the sources; the sacred records go to
+``runs/<preset>/records/<benchmark>/``. Figures go to ``figures/`` for ``quick`` and ``paper``;
+the ``smoke`` preset (seconds, used by the tests) writes them to ``runs/smoke/figures/`` so it
+never replaces the committed figures. A failing notebook stops the batch with the failing
+cell's error and the path of its executed copy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = ROOT / "notebooks"
+PRESETS = ("smoke", "quick", "paper")
+MUJOCO = ("cheetah_dir", "cheetah_vel", "ant_dir")
+KERNEL = "kshot-paper"
+
+
+@dataclass(frozen=True)
+class Job:
+    name: str  # the executed copy's name
+    notebook: str  # the source notebook in notebooks/
+    parameters: dict
+
+
+def plan(preset: str, out: Path, figures: Path, only: list[str] | None = None) -> list[Job]:
+    """The notebooks of one preset, in order (the figures notebook last)."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is not allowed; choose one of {list(PRESETS)}")
+    records = out / "records"
+    common = {"preset": preset, "figures_dir": str(figures)}
+    jobs = [Job("bias_analysis", "bias_analysis.ipynb",
+                {**common, "summary_path": str(out / "bias_summary.json")}),
+            Job("nav2d", "nav2d.ipynb", {**common, "records_dir": str(records / "nav2d")})]
+    jobs += [Job(f"mujoco_{b}", "mujoco.ipynb",
+                 {**common, "benchmark": b, "records_dir": str(records / b)}) for b in MUJOCO]
+    jobs.append(Job("figures", "figures.ipynb",
+                    {"records_dir": str(records), "figures_dir": str(figures)}))
+    if only:
+        names = {j.name for j in jobs}
+        bad = [o for o in only if o not in names]
+        if bad:
+            raise ValueError(f"--only {bad} is not allowed; choose from {sorted(names)}")
+        jobs = [j for j in jobs if j.name in only]
+    return jobs
+
+
+def run_jobs(jobs: list[Job], out: Path) -> list[Path]:
+    import papermill as pm
+
+    executed_dir = out / "executed"
+    executed_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i, job in enumerate(jobs, start=1):
+        dst = executed_dir / f"{job.name}.ipynb"
+        print(f"[{i}/{len(jobs)}] {job.notebook} -> {dst}  {job.parameters}", flush=True)
+        t0 = time.perf_counter()
+        try:
+            pm.execute_notebook(str(NOTEBOOKS / job.notebook), str(dst),
+                                parameters=job.parameters, kernel_name=KERNEL,
+                                cwd=str(NOTEBOOKS), progress_bar=True)
+        except pm.PapermillExecutionError as err:
+            print(f"\nFAILED: {job.notebook} (cell {err.exec_count}): {err.ename}: {err.evalue}"
+                  f"\nexecuted copy with the traceback: {dst}", file=sys.stderr)
+            raise SystemExit(1) from None
+        print(f"    done in {time.perf_counter() - t0:.0f} s", flush=True)
+        written.append(dst)
+    return written
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="quick", help="smoke | quick | paper (default quick)")
+    ap.add_argument("--out", default=None, help="records and executed notebooks "
+                    "(default runs/<preset>)")
+    ap.add_argument("--figures", default=None, help="figure folder (default figures/, "
+                    "runs/smoke/figures for smoke)")
+    ap.add_argument("--only", nargs="*", default=None, help="run only these notebooks")
+    args = ap.parse_args(argv)
+    if args.preset not in PRESETS:
+        ap.error(f"--preset {args.preset!r} is not allowed; choose one of {list(PRESETS)}")
+    out = Path(args.out) if args.out else ROOT / "runs" / args.preset
+    default_fig = out / "figures" if args.preset == "smoke" else ROOT / "figures"
+    figures = Path(args.figures) if args.figures else default_fig
+    jobs = plan(args.preset, out.resolve(), figures.resolve(), args.only)
+    t0 = time.perf_counter()
+    run_jobs(jobs, out.resolve())
+    print(f"\nall {len(jobs)} notebooks done in {time.perf_counter() - t0:.0f} s"
+          f"\n  figures:   {figures.resolve()}\n  records:   {(out / 'records').resolve()}"
+          f"\n  notebooks: {(out / 'executed').resolve()}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""Every notebook runs through papermill at the smoke preset and writes valid figures."""
+
+import json
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from kshot_paper import reproduce
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+EXPECTED_FIGURES = ["bias_analysis", "fig2_nav2d_learning_curve", "fig3_nav2d_exploration",
+                    "fig3_nav2d_exploration_context_only", "fig3_nav2d_exploration_score",
+                    "fig4_cheetah_dir", "fig4_cheetah_vel", "fig4_ant_dir"]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_source_notebook_is_diffable_and_names_an_existing_kernel(path):
+    from jupyter_client.kernelspec import KernelSpecManager
+
+    nb = json.loads(path.read_text())
+    code = [c for c in nb["cells"] if c["cell_type"] == "code"]
+    assert all(not c.get("outputs") and c.get("execution_count") is None for c in code)
+    assert [c for c in code if "parameters" in c.get("metadata", {}).get("tags", [])]
+    kernel = nb["metadata"]["kernelspec"]["name"]
+    assert kernel == reproduce.KERNEL
+    assert kernel in KernelSpecManager().find_kernel_specs()
+
+
+def test_every_notebook_the_reproduction_runs_exists():
+    jobs = reproduce.plan("smoke", Path("/tmp/x"), Path("/tmp/y"))
+    assert {j.notebook for j in jobs} == {p.name for p in NOTEBOOKS}
+
+
+def test_bad_preset_is_rejected_before_any_work(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        reproduce.main(["--preset", "huge", "--out", str(tmp_path)])
+    assert "huge" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.fixture(scope="module")
+def smoke_reproduction(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    figures = out / "figures"
+    reproduce.main(["--preset", "smoke", "--out", str(out), "--figures", str(figures)])
+    return out, figures
+
+
+def test_smoke_reproduction_writes_every_figure_as_a_valid_image(smoke_reproduction):
+    out, figures = smoke_reproduction
+    for name in EXPECTED_FIGURES:
+        png = figures / f"{name}.png"
+        assert png.exists(), f"{png} missing"
+        with Image.open(png) as im:
+            im.verify()
+        with Image.open(png) as im:
+            assert im.size[0] > 300 and im.size[1] > 200
+        assert (figures / f"{name}.pdf").read_bytes().startswith(b"%PDF")
+    executed = sorted(p.name for p in (out / "executed").glob("*.ipynb"))
+    assert len(executed) == len(reproduce.plan("smoke", out, figures))
+
+
+def test_bias_notebook_conclusion_holds(smoke_reproduction):
+    """Estimator (16) within its 95 % interval of (13), estimator (14) outside it."""
+    out, _ = smoke_reproduction
+    summary = json.loads((out / "bias_summary.json").read_text())
+    assert summary["reparam_16_within_ci"] is True
+    assert summary["score_14_outside_ci"] is True
+    assert abs(summary["mean_16"] - summary["analytic_13"]) <= summary["ci95_16"]
+
+
+def test_failing_notebook_stops_with_the_cell_error_and_the_executed_copy(tmp_path, capsys):
+    job = reproduce.Job("nav2d_bad", "nav2d.ipynb",
+                        {"preset": "smoke", "records_dir": str(tmp_path / "r"),
+                         "figures_dir": str(tmp_path / "f"), "methods": {"nonsense": 1}})
+    with pytest.raises(SystemExit):
+        reproduce.run_jobs([job], tmp_path)
+    err = capsys.readouterr().err
+    assert "ValueError" in err and "nonsense" in err
+    assert str(tmp_path / "executed" / "nav2d_bad.ipynb") in err
