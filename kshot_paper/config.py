@@ -26,6 +26,7 @@ _MJ_NET = {"hidden": (256, 256), "context_dim": 64, "embed_dim": 64}
 PRESETS: dict[str, dict[str, dict]] = {
     "nav2d": {
         "smoke": {"n_iterations": 3, "n_tasks": 4, "critic_updates": 2, "batch_sequences": 4,
+                  "replay_meta_updates": 1,
                   "eval_every": 2, "n_eval_tasks": 4, "checkpoint_every": 1,
                   "hidden": (32, 32), "context_dim": 16, "embed_dim": 16, "horizon": 20},
         "quick": {"n_iterations": 300, "n_tasks": 8, "critic_updates": 8, "batch_sequences": 8,
@@ -38,6 +39,7 @@ PRESETS: dict[str, dict[str, dict]] = {
 for _mj in ("cheetah_dir", "cheetah_vel", "ant_dir"):
     PRESETS[_mj] = {
         "smoke": {"n_iterations": 2, "n_tasks": 2, "critic_updates": 1, "batch_sequences": 2,
+                  "replay_meta_updates": 1,
                   "eval_every": 2, "n_eval_tasks": 2, "checkpoint_every": 1,
                   "hidden": (32, 32), "context_dim": 16, "embed_dim": 16, "horizon": 20},
         "quick": {"n_iterations": 60, "n_tasks": 6, "critic_updates": 20, "batch_sequences": 4,
@@ -67,7 +69,8 @@ def default_config():
     n_tasks = _p.get("n_tasks", 8)  # N: meta-training tasks per iteration
     n_iterations = _p.get("n_iterations", 100)  # iterations of Algorithm 1's outer loop
     inner_lr = 0.1  # α of eqs. (5)/(17): the adaptation step size
-    alpha_temp = 0.2  # α of eqs. (6)-(10): the entropy temperature
+    alpha_temp = 0.2  # α of eqs. (6)-(10): the entropy temperature (its start value if tuned)
+    target_entropy = None  # None: α fixed (the paper); a number: tune α to this entropy/dim
     reward_scale = 1.0  # rewards are multiplied by this in L^Q (SAC's reward scale)
     gamma = 0.99  # discount of eq. (9)
     policy_lr = 3e-4  # β for θ (Adam)
@@ -76,6 +79,7 @@ def default_config():
     delta = 0.005  # δ: soft update rate of the target V̂ (Algorithm 1, line 16)
     critic_updates = _p.get("critic_updates", 8)  # L^Q/L^V steps per iteration
     batch_sequences = _p.get("batch_sequences", 8)  # task sequences per critic batch
+    replay_meta_updates = _p.get("replay_meta_updates", 0)  # extra θ steps from D (0: Alg. 1)
     replay_capacity = 2000  # task sequences kept in D
     explore_weight = 1.0  # weight of J^SAC(θ) on the trial states (trains the exploring policy)
     bootstrap_across_episodes = True  # a task's episodes form one MDP for the critic (RL²-like)

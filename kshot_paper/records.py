@@ -122,3 +122,27 @@ def final_table(records: list[Record]) -> pd.DataFrame:
                    adaptation_steps_per_task=("adaptation_steps_per_task", "first"),
                    env_steps=("env_steps", "first"))
               .reset_index())
+
+
+def summarize(root: str | Path) -> pd.DataFrame:
+    """One row per run under ``root``: id, status, benchmark, method, seed, final test return,
+    its unadapted twin, and the environment steps."""
+    rows = []
+    for rec in load_records(root, status=None):
+        fe = rec.info.get("final_eval", {})
+        last = rec.metric("test/return")
+        rows.append({"run": str(rec.path.relative_to(root)), "status": rec.status,
+                     "benchmark": rec.config.get("benchmark"), "method": rec.label,
+                     "seed": rec.config.get("seed"),
+                     "test_return": fe.get("test/return", last.value.iloc[-1] if len(last)
+                                           else None),
+                     "unadapted": fe.get("test/return_unadapted"),
+                     "env_steps": rec.info.get("env_steps")})
+    return pd.DataFrame(rows)
+
+
+if __name__ == "__main__":  # python -m kshot_paper.records runs/
+    import sys
+
+    pd.set_option("display.width", 200)
+    print(summarize(sys.argv[1] if len(sys.argv) > 1 else "runs").to_string(index=False))

@@ -15,9 +15,12 @@ from kshot_paper.sampler import Phase
 
 
 def concat_phases(*phases: Phase) -> dict[str, torch.Tensor]:
-    """Concatenate phases of the same N tasks along time; adds an ``episode_end`` flag."""
+    """Concatenate phases of the same N tasks along time; adds an ``episode_end`` flag and
+    ``is_test``, true on the slots of the last phase (the test episode after the trials)."""
     keys = ("obs", "act", "rew", "next_obs", "valid", "terminated")
     out = {k: torch.cat([getattr(p, k) for p in phases], dim=1) for k in keys}
+    out["is_test"] = torch.cat([torch.full_like(p.valid, i == len(phases) - 1)
+                                for i, p in enumerate(phases)], dim=1)
     ends = []
     for p in phases:
         end = torch.zeros(p.n_tasks, p.episodes, p.horizon, dtype=torch.bool)
@@ -33,7 +36,7 @@ def concat_phases(*phases: Phase) -> dict[str, torch.Tensor]:
 class SequenceReplay:
     """A ring buffer of task sequences, each at most ``max_len`` transitions long."""
 
-    FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "episode_end")
+    FIELDS = ("obs", "act", "rew", "next_obs", "terminated", "episode_end", "is_test")
 
     def __init__(self, capacity: int, max_len: int, obs_dim: int, act_dim: int, task_dim: int):
         if capacity < 1:
@@ -45,6 +48,7 @@ class SequenceReplay:
         self.next_obs = np.zeros((capacity, max_len, obs_dim), np.float32)
         self.terminated = np.zeros((capacity, max_len), bool)
         self.episode_end = np.zeros((capacity, max_len), bool)
+        self.is_test = np.zeros((capacity, max_len), bool)
         self.task = np.zeros((capacity, task_dim), np.float32)
         self.lengths = np.zeros(capacity, np.int64)
         self.size = 0

@@ -65,6 +65,7 @@ CHOICES = {
 POSITIVE_INTS = ("trials", "horizon", "n_tasks", "n_iterations", "critic_updates",
                  "batch_sequences", "replay_capacity", "eval_every", "n_eval_tasks",
                  "checkpoint_every", "context_dim", "embed_dim", "torch_threads")
+NONNEG_INTS = ("replay_meta_updates",)
 NONNEG_FLOATS = ("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
                  "max_grad_norm", "explore_weight", "reward_scale")
 
@@ -78,6 +79,10 @@ def validate_config(cfg: dict) -> None:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(f"{key}={v!r} is not allowed; it must be an integer >= 1")
+    for key in NONNEG_INTS:
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ConfigError(f"{key}={v!r} is not allowed; it must be an integer >= 0")
     for key in NONNEG_FLOATS:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
@@ -92,6 +97,11 @@ def validate_config(cfg: dict) -> None:
     if cfg["method"] != "kshot" and cfg["adaptation"] != "none":
         raise ConfigError(f"adaptation={cfg['adaptation']!r} is not allowed with "
                           f"method={cfg['method']!r}; the references use adaptation='none'")
+    te = cfg["target_entropy"]
+    if te is not None and (isinstance(te, bool) or not isinstance(te, int | float)
+                           or not math.isfinite(te)):
+        raise ConfigError(f"target_entropy={te!r} is not allowed; give a finite number "
+                          "(entropy per action dimension on the [-1, 1] box) or None")
     if not isinstance(cfg["env_kwargs"], dict):
         raise ConfigError(f"env_kwargs={cfg['env_kwargs']!r} is not allowed; give a dict")
 
@@ -160,6 +170,12 @@ class KShotTrainer:
         self.critic_opt = torch.optim.Adam(
             [*self.q_net.parameters(), *self.v_net.parameters()], lr=cfg["critic_lr"])
         self.encoder_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg["encoder_lr"])
+        # α (entropy temperature): fixed, or tuned towards a target entropy as in SAC v2
+        self.log_alpha = torch.tensor(math.log(max(cfg["alpha_temp"], 1e-8)), requires_grad=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg["policy_lr"])
+        if cfg["target_entropy"] is not None:  # per action dimension, on the [-1, 1] box
+            self.entropy_target = (cfg["target_entropy"] * self.act_dim
+                                   + float(torch.log(self.policy.action_scale).sum()))
         seq_len = (cfg["trials"] + 1) * cfg["horizon"]
         self.replay = SequenceReplay(cfg["replay_capacity"], seq_len, self.obs_dim,
                                      self.act_dim, self.task_dim)
@@ -171,6 +187,25 @@ class KShotTrainer:
                         disable_env_checker=True, **self.cfg["env_kwargs"])
 
     # -- pieces shared by training and evaluation -------------------------------------------
+    @property
+    def alpha(self) -> float:
+        """The entropy temperature α of eqs. (6)-(10), (12), (17) right now."""
+        if self.cfg["target_entropy"] is None:
+            return self.cfg["alpha_temp"]
+        return float(self.log_alpha.detach().exp())
+
+    def temperature_update(self, log_probs: torch.Tensor, mask: torch.Tensor) -> dict:
+        """SAC v2's α step (an addition to the paper, which fixes α): raise α when the policy's
+        entropy −E[log π] is below the target, lower it when above. No-op for a fixed α."""
+        if self.cfg["target_entropy"] is None:
+            return {}
+        gap = (log_probs.detach() + self.entropy_target)[mask]
+        loss = -(self.log_alpha * gap).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.alpha_opt.step()
+        return {"alpha": self.alpha, "entropy": -float(log_probs.detach()[mask].mean())}
+
     def _noise(self, n: int) -> torch.Tensor:
         return torch.randn(n, self.act_dim, generator=self.rngs.torch)
 
@@ -225,7 +260,7 @@ class KShotTrainer:
         first_order = self.cfg["first_order"] if create_graph is None else not create_graph
         adapted = adapt_eqs.adapt_tasks(
             self.policy, self.q_net, trial.obs, trial.context, noise,
-            inner_lr=self.cfg["inner_lr"], alpha_temp=self.cfg["alpha_temp"],
+            inner_lr=self.cfg["inner_lr"], alpha_temp=self.alpha,
             estimator=estimator, first_order=first_order, mask=trial.valid)
         check_finite(f"the adaptation step θ' (eq. {'17' if estimator == 'reparam' else '12'})",
                      **{f"θ'[{k}]": v.detach() for k, v in adapted.items()})
@@ -246,7 +281,7 @@ class KShotTrainer:
         if cfg["outer_estimator"] == "critic":
             j_meta = adapt_eqs.critic_meta_objective(
                 params, self.policy, self.q_net, test.obs, test.context, test.eps,
-                cfg["alpha_temp"], mask=test.valid)
+                self.alpha, mask=test.valid)
         else:
             j_meta = adapt_eqs.reinforce_meta_objective(
                 params, self.policy, test.obs, test.context, test.pre_tanh,
@@ -258,7 +293,7 @@ class KShotTrainer:
             stacked = {k: v.unsqueeze(0).expand(trial.n_tasks, *v.shape) for k, v in theta.items()}
             j_explore = adapt_eqs.critic_meta_objective(
                 stacked, self.policy, self.q_net, trial.obs, trial.context, trial.eps,
-                cfg["alpha_temp"], mask=trial.valid)
+                self.alpha, mask=trial.valid)
             objective = objective + cfg["explore_weight"] * j_explore
         check_finite("the meta-objective (eq. 5/17)", meta_objective=objective)
         self.policy_opt.zero_grad(set_to_none=True)
@@ -266,21 +301,31 @@ class KShotTrainer:
         self._clip(self.policy.parameters())
         self.policy_opt.step()
         check_finite("θ after the meta-update", **dict(self.policy.named_parameters()))
+        with torch.no_grad():
+            _, log_probs, _ = self.policy(trial.obs, trial.context, trial.eps)
+        temperature = self.temperature_update(log_probs, trial.valid)
         step = sum(((params[k] - v) ** 2).sum(dim=tuple(range(1, v.dim() + 1)))
                    for k, v in self.policy.named_parameters())
         return {"loss/meta": -float(j_meta.detach()), "loss/explore": -float(j_explore.detach()),
-                "adapt/step_norm": float(step.detach().sqrt().mean())}
+                "adapt/step_norm": float(step.detach().sqrt().mean()), **temperature}
 
-    def critic_update(self) -> dict[str, float]:
-        """Lines 9-10, 13-16: L^Q (eq. 9) for ψ and φ, L^V (eq. 10) for η, soft update of η'."""
-        cfg = self.cfg
-        batch = self.replay.sample(cfg["batch_sequences"], self.rngs.np)
-        mask = batch["mask"]
+    def replay_batch(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Line 9: whole task sequences from D, contexts recomputed by the current encoder.
+
+        Returns the batch and ``[B, L + 1, C]`` contexts (``[:, t]`` before transition t).
+        """
+        batch = self.replay.sample(self.cfg["batch_sequences"], self.rngs.np)
         if self.oracle:
-            ctx_all = batch["task"][:, None].expand(-1, mask.shape[1] + 1, -1)
+            ctx_all = batch["task"][:, None].expand(-1, batch["mask"].shape[1] + 1, -1)
         else:
             ctx_all = self.encoder.sequence(batch["obs"], batch["act"], batch["rew"],
                                             batch["next_obs"], batch["lengths"])
+        return batch, ctx_all
+
+    def critic_update(self, batch, ctx_all) -> dict[str, float]:
+        """Lines 9-10, 13-16: L^Q (eq. 9) for ψ and φ, L^V (eq. 10) for η, soft update of η'."""
+        cfg = self.cfg
+        mask = batch["mask"]
         c_t, c_next = ctx_all[:, :-1], ctx_all[:, 1:]
         boot_obs, not_done = bootstrap_inputs(batch, cfg["bootstrap_across_episodes"])
         q_pred = self.q_net(batch["obs"], batch["act"], c_t)
@@ -294,7 +339,7 @@ class KShotTrainer:
             new_act, log_prob, _ = self.policy(batch["obs"], c_det, eps)
             q_new = self.q_net(batch["obs"], new_act, c_det)
         v_pred = self.v_net(batch["obs"], c_det)
-        loss_v = objectives.value_loss(v_pred, q_new, log_prob, cfg["alpha_temp"], mask=mask)
+        loss_v = objectives.value_loss(v_pred, q_new, log_prob, self.alpha, mask=mask)
         check_finite("the critic update (eqs. 9-10)", loss_q=loss_q, loss_v=loss_v)
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
@@ -305,6 +350,46 @@ class KShotTrainer:
         self.encoder_opt.step()
         soft_update(self.v_target, self.v_net, cfg["delta"])
         return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
+
+    def replay_meta_update(self, batch, ctx_all) -> dict[str, float]:
+        """Extra meta-updates from D (an off-policy addition to Algorithm 1, as PEARL trains
+        from replay): θ'_i = U(θ, trial part of sequence i) by eq. (17), then the critic outer
+        objective on its test part, plus ``explore_weight`` · J^SAC(θ) on the trial part.
+
+        The stored sequences were sampled by older policies, so ε is drawn afresh (eq. 17's
+        ε_i ~ N(0, 1)); the contexts are the current encoder's, detached.
+        """
+        cfg = self.cfg
+        ctx = ctx_all[:, :-1].detach()
+        trial_mask = batch["mask"] & ~batch["is_test"]
+        test_mask = batch["mask"] & batch["is_test"]
+        n = ctx.shape[0]
+        theta = dict(self.policy.named_parameters())
+        stacked = {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in theta.items()}
+        if cfg["adaptation"] == "none":
+            params = stacked
+        else:
+            noise = torch.randn(*batch["act"].shape, generator=self.rngs.torch)
+            if cfg["adaptation"] == "score":
+                noise = self.policy(batch["obs"], ctx, noise)[2].detach()
+            params = adapt_eqs.adapt_tasks(
+                self.policy, self.q_net, batch["obs"], ctx, noise, inner_lr=cfg["inner_lr"],
+                alpha_temp=self.alpha, estimator=cfg["adaptation"],
+                first_order=cfg["first_order"], mask=trial_mask)
+        eps = torch.randn(*batch["act"].shape, generator=self.rngs.torch)
+        j_meta = adapt_eqs.critic_meta_objective(params, self.policy, self.q_net, batch["obs"],
+                                                 ctx, eps, self.alpha, mask=test_mask)
+        objective = j_meta
+        if cfg["explore_weight"] > 0:
+            objective = objective + cfg["explore_weight"] * adapt_eqs.critic_meta_objective(
+                stacked, self.policy, self.q_net, batch["obs"], ctx, eps, self.alpha,
+                mask=trial_mask)
+        check_finite("the replay meta-update", meta_objective=objective)
+        self.policy_opt.zero_grad(set_to_none=True)
+        (-objective).backward()
+        self._clip(self.policy.parameters())
+        self.policy_opt.step()
+        return {"loss/meta_replay": -float(j_meta.detach())}
 
     def _clip(self, params) -> None:
         if self.cfg["max_grad_norm"] > 0:
@@ -326,9 +411,15 @@ class KShotTrainer:
             metrics[f"train/trial_return_{k}"] = r
         if cfg["method"] != "random":
             metrics.update(self.meta_update(params, trial, test))
-            losses = [self.critic_update() for _ in range(cfg["critic_updates"])]
-            for key in losses[0]:
-                metrics[key] = float(np.mean([m[key] for m in losses]))
+            losses: dict[str, list[float]] = {}
+            for u in range(cfg["critic_updates"]):
+                batch, ctx_all = self.replay_batch()
+                update = self.critic_update(batch, ctx_all)
+                if u < cfg["replay_meta_updates"] and cfg["outer_estimator"] == "critic":
+                    update.update(self.replay_meta_update(batch, ctx_all))
+                for key, value in update.items():
+                    losses.setdefault(key, []).append(value)
+            metrics.update({key: float(np.mean(v)) for key, v in losses.items()})
         self.iteration += 1
         return metrics
 
@@ -367,6 +458,7 @@ class KShotTrainer:
             "v_target": self.v_target.state_dict(),
             "policy_opt": self.policy_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
             "encoder_opt": self.encoder_opt.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(), "alpha_opt": self.alpha_opt.state_dict(),
             "replay": self.replay.state_dict(), "rngs": self.rngs.state_dict(),
         }
 
@@ -375,6 +467,9 @@ class KShotTrainer:
         for name in ("encoder", "policy", "q_net", "v_net", "v_target", "policy_opt",
                      "critic_opt", "encoder_opt", "replay", "rngs"):
             getattr(self, name).load_state_dict(s[name])
+        with torch.no_grad():
+            self.log_alpha.copy_(s["log_alpha"])
+        self.alpha_opt.load_state_dict(s["alpha_opt"])
 
 
 def _episode(phase: Phase, task: int, episode: int) -> dict:

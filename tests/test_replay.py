@@ -109,7 +109,8 @@ def test_replay_ring_buffer_overwrites_oldest_and_round_trips_state():
                 "rew": torch.zeros(1, 3), "next_obs": torch.zeros(1, 3, 1),
                 "valid": torch.ones(1, 3, dtype=torch.bool),
                 "terminated": torch.zeros(1, 3, dtype=torch.bool),
-                "episode_end": torch.zeros(1, 3, dtype=torch.bool)}
+                "episode_end": torch.zeros(1, 3, dtype=torch.bool),
+                "is_test": torch.zeros(1, 3, dtype=torch.bool)}
         replay.add(seqs, np.zeros((1, 1), np.float32))
     assert len(replay) == 2 and sorted(replay.obs[:, 0, 0].tolist()) == [1.0, 2.0]
     other = SequenceReplay(2, 3, 1, 1, 1)

@@ -191,3 +191,19 @@ def test_kill_and_resume_same_config_matches_uninterrupted(tmp_path):
     assert info["resumed_from"]["iteration"] == it
     assert _strip_timestamps(_metrics(resumed / "1")) == _strip_timestamps(_metrics(full / "1"))
     assert (resumed / "1" / "eval_trajectories.json").exists()
+
+
+@pytest.mark.parametrize("target,direction", [(5.0, 1), (-5.0, -1)])
+def test_tuned_temperature_moves_towards_the_target_entropy(target, direction):
+    """With target_entropy set, α rises while the policy's entropy is below the target and
+    falls while above; without it α stays the configured constant."""
+    cfg = ex.run(named_configs=["nav2d", "smoke"], config_updates={
+        **QUIET, "target_entropy": target, "n_iterations": 1}, options={"--loglevel": "ERROR"}
+    ).config
+    tr = KShotTrainer(dict(cfg))
+    for _ in range(3):
+        tr.iterate()
+    assert (tr.alpha - cfg["alpha_temp"]) * direction > 0
+    fixed = KShotTrainer({**cfg, "target_entropy": None})
+    fixed.iterate()
+    assert fixed.alpha == cfg["alpha_temp"]
