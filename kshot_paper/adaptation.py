@@ -25,6 +25,13 @@ import torch
 from torch import nn
 from torch.func import functional_call, vmap
 
+from kshot_paper.networks import (
+    SquashedGaussianPolicy,
+    is_plain_mlp,
+    squashed_gaussian,
+    squashed_gaussian_log_prob,
+    stacked_mlp,
+)
 from kshot_paper.objectives import masked_mean
 
 Params = dict[str, torch.Tensor]
@@ -262,6 +269,11 @@ def adapt_tasks_reference(
     return {name: torch.stack([a[name] for a in adapted]) for name in theta}
 
 
+#: Trial states per batched pass of :func:`adapt_tasks`: tasks are grouped to about this many,
+#: so that a pass's activations (rows × 256 floats per layer) stay in a CPU core's cache.
+ROWS_PER_PASS = 2048
+
+
 def adapt_tasks(
     policy: nn.Module,
     q_net: nn.Module,
@@ -278,6 +290,15 @@ def adapt_tasks(
 
     Each task i is adapted from the policy's own θ on its own trial buffer D_i.
 
+    Many steps are taken with one forward and one backward pass: θ is expanded to copies
+    θ_1..θ_G (a view, ∂θ_i/∂θ = I), task i's objective J_i is evaluated under θ_i only (batched
+    matmuls, :func:`batched_policy`), and the gradient of Σ_i J_i(θ_i) with respect to the
+    copies is, block by block, ∇J_i(θ_i) = ∇_θ J_i(θ): exactly the gradients of eq. (17). So
+    θ'_i = θ_i + inner_lr ∇J_i is, value and graph, the step :func:`adapt` takes per task (the
+    plain loop :func:`adapt_tasks_reference`; a test checks both against each other). Tasks go
+    in groups of about :data:`ROWS_PER_PASS` trial states (one pass over all 20 × 400 states of
+    a cheetah meta-batch measured slower than the loop on a CPU with 2 MB of L2 per core).
+
     Args:
         policy: the meta-policy; θ = ``dict(policy.named_parameters())``.
         q_net: Q_ψ(s, a|c) (no gradient reaches ψ).
@@ -293,12 +314,75 @@ def adapt_tasks(
 
     Returns:
         Stacked θ': ``{name: tensor [N, *param.shape]}``; with ``inner_lr = 0`` each slice is θ.
-        Currently the loop of :func:`adapt_tasks_reference`.
     """
-    return adapt_tasks_reference(
-        policy, q_net, obs, context, actions_noise, inner_lr, alpha_temp,
-        estimator=estimator, first_order=first_order, mask=mask,
-    )  # fmt: skip
+    _check_inner_lr(inner_lr)
+    if estimator not in ("reparam", "score"):
+        raise ValueError(f"estimator must be 'reparam' or 'score', got {estimator!r}")
+    n_tasks = obs.shape[0]
+    for name, t in (("context", context), ("actions_noise", actions_noise), ("mask", mask)):
+        if t is not None and t.shape[0] != n_tasks:
+            raise ValueError(f"{name} has {t.shape[0]} tasks, obs has {n_tasks}")
+    theta = dict(policy.named_parameters())
+    frozen = [name for name, p in theta.items() if not p.requires_grad]
+    if frozen:
+        raise ValueError(f"adapt_tasks: parameters {frozen} do not require grad")
+    group = max(1, ROWS_PER_PASS // max(1, obs.shape[1]))
+    parts = []
+    for start in range(0, n_tasks, group):
+        tasks = slice(start, start + group)
+        parts.append(_adapt_task_group(
+            theta, policy, q_net, obs[tasks], context[tasks], actions_noise[tasks], inner_lr,
+            alpha_temp, estimator, first_order, None if mask is None else mask[tasks]))
+    if len(parts) == 1:
+        return parts[0]
+    return {k: torch.cat([part[k] for part in parts]) for k in theta}
+
+
+def _adapt_task_group(theta: Params, policy, q_net, obs, context, actions_noise, inner_lr,
+                      alpha_temp, estimator, first_order, mask) -> Params:
+    """θ'_i = θ_i + inner_lr ∇J_i(θ_i) for a group of tasks, one forward and one backward."""
+    n = obs.shape[0]
+    names = list(theta)
+    with torch.enable_grad():
+        copies = {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in theta.items()}
+        per_task = _batched_adaptation_objectives(
+            copies, policy, q_net, obs, context, actions_noise, alpha_temp, estimator, mask)
+        grads = torch.autograd.grad(per_task.sum(), [copies[k] for k in names],
+                                    create_graph=not first_order)
+    if first_order:
+        grads = [g.detach() for g in grads]
+    return {k: copies[k] + inner_lr * g for k, g in zip(names, grads, strict=True)}
+
+
+def _batched_adaptation_objectives(
+    stacked_params: Params,
+    policy: nn.Module,
+    q_net: nn.Module,
+    obs: torch.Tensor,
+    context: torch.Tensor,
+    actions_noise: torch.Tensor,
+    alpha_temp: float,
+    estimator: str,
+    mask: torch.Tensor | None,
+) -> torch.Tensor:
+    """``[N]``: task i's :func:`reparam_adaptation_objective` (eq. (17)) or
+    :func:`score_adaptation_objective` (eq. (12)) under its own θ_i = ``stacked_params[·][i]``."""
+    context = context.detach()
+    if estimator == "reparam":
+        action, log_prob, _ = batched_policy(policy, stacked_params, obs, context, actions_noise)
+        values = _critic_values(q_net, obs, action, context) - alpha_temp * log_prob
+    else:
+        pre_tanh = actions_noise.detach()
+        log_prob = batched_policy_log_prob(policy, stacked_params, obs, context, pre_tanh)
+        action = policy.action_bias + policy.action_scale * torch.tanh(pre_tanh)
+        q = _critic_values(q_net, obs, action, context)
+        values = log_prob * (q - alpha_temp * log_prob).detach()  # the ⊥ of eq. (12)
+    if mask is None:
+        return values.mean(1)
+    if mask.shape != values.shape:
+        raise ValueError(f"mask shape {tuple(mask.shape)} != values shape {tuple(values.shape)}")
+    mask = mask.to(values.dtype)
+    return (values * mask).sum(1) / mask.sum(1).clamp_min(1.0)
 
 
 # --------------------------------------------------------------------------- N policies at once
@@ -315,6 +399,19 @@ def _check_stacked(policy: nn.Module, stacked_params: Params, n_tasks: int, what
             )
 
 
+def _has_stacked_path(policy: nn.Module) -> bool:
+    """Our policy class with a plain ReLU MLP body: N parameter sets go through batched matmuls
+    (:func:`~kshot_paper.networks.stacked_mlp`) instead of a ``vmap`` over ``functional_call``."""
+    return type(policy) is SquashedGaussianPolicy and is_plain_mlp(policy.body)
+
+
+def _stacked_mean_log_std(policy, stacked_params: Params, obs, context):
+    """``policy.mean_log_std`` under N parameter sets (``[N, ...]`` inputs)."""
+    body = {name[len("body."):]: p for name, p in stacked_params.items()}
+    out = stacked_mlp(policy.body, body, torch.cat([obs, context], dim=-1))
+    return policy.split_output(out)
+
+
 def batched_policy(
     policy: nn.Module,
     stacked_params: Params,
@@ -322,9 +419,11 @@ def batched_policy(
     context: torch.Tensor,
     eps: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """π_{θ'_i}(·|s, c) for N parameter sets at once: ``vmap`` over ``functional_call``.
+    """π_{θ'_i}(·|s, c) for N parameter sets at once.
 
-    Task i's inputs are acted on by its own θ'_i (``stacked_params[name][i]``).
+    Task i's inputs are acted on by its own θ'_i (``stacked_params[name][i]``). Our policy runs
+    as one batched matmul per layer (:func:`~kshot_paper.networks.stacked_mlp`); any other
+    module as a ``vmap`` over ``functional_call`` (the same numbers, more overhead per call).
 
     Args:
         policy: the policy (structure and action bounds).
@@ -337,6 +436,9 @@ def batched_policy(
         ``(action [N, ..., act_dim], log_prob [N, ...], pre_tanh [N, ..., act_dim])``.
     """
     _check_stacked(policy, stacked_params, obs.shape[0], "batched_policy")
+    if _has_stacked_path(policy):
+        mean, log_std = _stacked_mean_log_std(policy, stacked_params, obs, context)
+        return squashed_gaussian(mean, log_std, eps, policy.action_scale, policy.action_bias)
 
     def one_task(params, o, c, e):
         return functional_call(policy, params, (o, c, e))
@@ -356,6 +458,9 @@ def batched_policy_log_prob(
     Shapes as in :func:`batched_policy`; returns ``[N, ...]``.
     """
     _check_stacked(policy, stacked_params, obs.shape[0], "batched_policy_log_prob")
+    if _has_stacked_path(policy):
+        mean, log_std = _stacked_mean_log_std(policy, stacked_params, obs, context)
+        return squashed_gaussian_log_prob(mean, log_std, pre_tanh, policy.action_scale)
 
     def one_task(params, o, c, u):
         return policy_log_prob(policy, params, o, c, u)

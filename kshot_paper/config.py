@@ -29,8 +29,8 @@ PRESETS: dict[str, dict[str, dict]] = {
                   "replay_meta_updates": 1,
                   "eval_every": 2, "n_eval_tasks": 4, "checkpoint_every": 1,
                   "hidden": (32, 32), "context_dim": 16, "embed_dim": 16, "horizon": 20},
-        "quick": {"n_iterations": 300, "n_tasks": 8, "critic_updates": 8, "batch_sequences": 8,
-                  "eval_every": 20, "n_eval_tasks": 8, "checkpoint_every": 25, **_NAV_NET},
+        "quick": {"n_iterations": 500, "n_tasks": 8, "critic_updates": 8, "batch_sequences": 8,
+                  "eval_every": 25, "n_eval_tasks": 16, "checkpoint_every": 25, **_NAV_NET},
         "paper": {"n_iterations": 2000, "n_tasks": 20, "critic_updates": 20,
                   "batch_sequences": 16, "eval_every": 50, "n_eval_tasks": 20,
                   "checkpoint_every": 50, **_NAV_NET},
@@ -42,12 +42,32 @@ for _mj in ("cheetah_dir", "cheetah_vel", "ant_dir"):
                   "replay_meta_updates": 1,
                   "eval_every": 2, "n_eval_tasks": 2, "checkpoint_every": 1,
                   "hidden": (32, 32), "context_dim": 16, "embed_dim": 16, "horizon": 20},
-        "quick": {"n_iterations": 60, "n_tasks": 6, "critic_updates": 20, "batch_sequences": 4,
-                  "eval_every": 10, "n_eval_tasks": 6, "checkpoint_every": 10, **_MJ_NET},
+        # ~6 min on one idle core (measured); off-policy meta-updates give θ 500 steps
+        "quick": {"n_iterations": 50, "n_tasks": 6, "critic_updates": 30, "batch_sequences": 4,
+                  "replay_meta_updates": 10, "eval_every": 5, "n_eval_tasks": 6,
+                  "checkpoint_every": 10, **_MJ_NET},
         "paper": {"n_iterations": 2000, "n_tasks": 20, "critic_updates": 100,
                   "batch_sequences": 16, "eval_every": 50, "n_eval_tasks": 20,
                   "checkpoint_every": 50, **_MJ_NET},
     }
+
+# Values tuned per benchmark (issue 8); a key given on the command line still wins.
+TUNED: dict[str, dict] = {
+    "nav2d": {
+        # The progress reward is at most 0.28 a step, below α·entropy at α = 0.2 for actions in
+        # [-0.2, 0.2]²: unscaled, the policy stays near random. ×10 makes reaching the goal
+        # worth ~25 against an entropy bonus of ~10 an episode at α = 0.1.
+        "reward_scale": 10.0,
+        # α = 0.05 or less collapsed every trial onto one quadrant (no data to learn that a
+        # failed quadrant should not be tried again); 0.2 kept the policy near random.
+        "alpha_temp": 0.1,
+        # One meta-update per iteration (Algorithm 1 as printed) left θ nearly untrained in a
+        # 10-minute budget; one off-policy meta-update per critic update, and 1e-3 rates, learn
+        # the explore-then-exploit behaviour within it.
+        "replay_meta_updates": 8,
+        "policy_lr": 1e-3, "critic_lr": 1e-3, "encoder_lr": 1e-3,
+    },
+}
 
 # The paper's K (trials per task); its H is each benchmark's horizon.
 PAPER_TRIALS = {"nav2d": 3, "cheetah_dir": 2, "cheetah_vel": 2, "ant_dir": 2}
@@ -62,20 +82,20 @@ def default_config():
     adaptation = "reparam"  # reparam: eq. (17) | score: eq. (12) | none: no gradient step
     outer_estimator = "critic"  # critic: soft value of θ' on test states | reinforce: eq. (4)
     first_order = False  # drop the second-order term of ∇_θ θ' (keep θ' but cut its graph)
-    _p = PRESETS.get(benchmark, {}).get(preset, {})  # the preset's row (not a config key)
+    _p = {**TUNED.get(benchmark, {}), **PRESETS.get(benchmark, {}).get(preset, {})}  # (no key)
     trials = PAPER_TRIALS.get(benchmark, 2)  # K: trial episodes per task before adapting
     _h = BENCHMARKS[benchmark].horizon if benchmark in BENCHMARKS else 1  # (not a key)
     horizon = _p.get("horizon", _h)  # H: steps per episode (the benchmark's horizon)
     n_tasks = _p.get("n_tasks", 8)  # N: meta-training tasks per iteration
     n_iterations = _p.get("n_iterations", 100)  # iterations of Algorithm 1's outer loop
     inner_lr = 0.1  # α of eqs. (5)/(17): the adaptation step size
-    alpha_temp = 0.2  # α of eqs. (6)-(10): the entropy temperature (its start value if tuned)
+    alpha_temp = _p.get("alpha_temp", 0.2)  # α of eqs. (6)-(10): temperature (start if tuned)
     target_entropy = None  # None: α fixed (the paper); a number: tune α to this entropy/dim
-    reward_scale = 1.0  # rewards are multiplied by this in L^Q (SAC's reward scale)
+    reward_scale = _p.get("reward_scale", 1.0)  # rewards are scaled by this in L^Q
     gamma = 0.99  # discount of eq. (9)
-    policy_lr = 3e-4  # β for θ (Adam)
-    critic_lr = 3e-4  # β for ψ, η (Adam)
-    encoder_lr = 3e-4  # β for φ (Adam)
+    policy_lr = _p.get("policy_lr", 3e-4)  # β for θ (Adam)
+    critic_lr = _p.get("critic_lr", 3e-4)  # β for ψ, η (Adam)
+    encoder_lr = _p.get("encoder_lr", 3e-4)  # β for φ (Adam)
     delta = 0.005  # δ: soft update rate of the target V̂ (Algorithm 1, line 16)
     critic_updates = _p.get("critic_updates", 8)  # L^Q/L^V steps per iteration
     batch_sequences = _p.get("batch_sequences", 8)  # task sequences per critic batch
@@ -87,6 +107,7 @@ def default_config():
     hidden = _p.get("hidden", (256, 256))  # hidden widths of π, Q and V
     context_dim = _p.get("context_dim", 32)  # LSTM size = context size
     embed_dim = _p.get("embed_dim", 32)  # transition embedding size
+    encoder_forget_bias = 1.0  # initial LSTM forget-gate bias (open gate: longer memory)
     eval_every = _p.get("eval_every", 10)  # evaluate on the meta-test tasks every E iterations
     n_eval_tasks = _p.get("n_eval_tasks", 8)  # held-out tasks per evaluation
     eval_deterministic = True  # test phase of evaluations acts with the mean action

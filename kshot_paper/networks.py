@@ -21,10 +21,50 @@ from collections.abc import Sequence
 
 import torch
 from torch import nn
-from torch.distributions import Normal, TanhTransform
 
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
+
+
+class _ReLUConstantMask(torch.autograd.Function):
+    """relu(x) whose backward, ``grad · [x > 0]``, is differentiable in ``grad`` only.
+
+    relu'' = 0 almost everywhere, so the mask is a constant of the backward graph. Autograd's
+    own ReLU records the mask's dependence on x and, in a double backward, sends zeros back
+    through everything that computed x; this one records nothing there. Same values, same
+    first and second derivatives.
+    """
+
+    generate_vmap_rule = True  # so that vmap(functional_call(...)) still works
+
+    @staticmethod
+    def forward(x):
+        return torch.relu(x)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (out,) = ctx.saved_tensors
+        return torch.ops.aten.threshold_backward(grad, out.detach(), 0)
+
+
+class ReLU(nn.ReLU):
+    """``nn.ReLU`` for networks that are differentiated twice (the meta-gradient, eq. (16)).
+
+    Identical outputs and gradients; in a double backward it skips the ReLU's zero second
+    derivative instead of propagating zeros through the layers below it (for the 2×256
+    networks: 11 instead of 13 large matrix products per task in a meta-gradient, and no
+    second derivative through Q_ψ at all, which is piecewise linear in a). Plain
+    ``torch.relu`` when no gradient is recorded (acting).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _ReLUConstantMask.apply(x)
+        return torch.relu(x)
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
@@ -32,10 +72,37 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     last = in_dim
     for width in hidden:
-        layers += [nn.Linear(last, width), nn.ReLU()]
+        layers += [nn.Linear(last, width), ReLU()]
         last = width
     layers.append(nn.Linear(last, out_dim))
     return nn.Sequential(*layers)
+
+
+def is_plain_mlp(body: nn.Module) -> bool:
+    """Whether ``body`` is a ``nn.Sequential`` of ``nn.Linear`` and ``nn.ReLU`` layers only."""
+    return isinstance(body, nn.Sequential) and all(
+        isinstance(layer, nn.Linear | nn.ReLU) for layer in body)
+
+
+def stacked_mlp(body: nn.Sequential, weights: dict[str, torch.Tensor], x: torch.Tensor,
+                prefix: str = "") -> torch.Tensor:
+    """The plain MLP ``body`` under N parameter sets at once, one batched matmul per layer.
+
+    ``weights[prefix + "<i>.weight"]`` is ``[N, out, in]`` (bias ``[N, out]``) for layer i;
+    ``x`` is ``[N, ..., in]`` and row block n of it goes through parameter set n. The same
+    numbers as N :func:`torch.func.functional_call` calls (or a ``vmap`` over them), without
+    the per-set Python overhead. See :func:`is_plain_mlp`.
+    """
+    n, lead = x.shape[0], x.shape[1:-1]
+    h = x.reshape(n, -1, x.shape[-1])
+    for i, layer in enumerate(body):
+        if isinstance(layer, nn.Linear):
+            w_t = weights[f"{prefix}{i}.weight"].transpose(1, 2)
+            bias = weights.get(f"{prefix}{i}.bias")
+            h = torch.bmm(h, w_t) if bias is None else torch.baddbmm(bias.unsqueeze(1), h, w_t)
+        else:
+            h = layer(h)
+    return h.reshape(n, *lead, h.shape[-1])
 
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]
@@ -50,12 +117,18 @@ class ContextEncoder(nn.Module):
     :meth:`sequence` (whole stored sequences, batched across sequences, while training).
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, context_dim: int = 32, embed_dim: int = 64):
+    def __init__(self, obs_dim: int, act_dim: int, context_dim: int = 32, embed_dim: int = 64,
+                 forget_bias: float = 1.0):
         super().__init__()
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.context_dim = context_dim
         self.embed = nn.Linear(2 * obs_dim + act_dim + 1, embed_dim)
         self.lstm = nn.LSTM(embed_dim, context_dim, batch_first=True)
+        # Start the forget gate open (Jozefowicz et al., 2015): a context must keep what one
+        # trial episode found through the next one, ~100 steps of near-constant input later.
+        with torch.no_grad():
+            self.lstm.bias_ih_l0[context_dim:2 * context_dim].fill_(forget_bias)
+            self.lstm.bias_hh_l0[context_dim:2 * context_dim].zero_()
 
     @staticmethod
     def transition(obs, act, rew, next_obs) -> torch.Tensor:
@@ -72,9 +145,12 @@ class ContextEncoder(nn.Module):
     def step(self, obs, act, rew, next_obs, state: LSTMState) -> tuple[torch.Tensor, LSTMState]:
         """Encode one transition per task (inputs ``[B, ·]``); returns c_{t+1} ``[B, C]``, state."""
         x = torch.relu(self.embed(self.transition(obs, act, rew, next_obs)))
-        x = x.unsqueeze(1)
-        out, state = self.lstm(x, state)
-        return out[:, 0], state
+        # One cell step on the nn.LSTM's own weights: the arithmetic of ``self.lstm`` on a
+        # length-1 sequence, without its per-call overhead (the sampler calls this every step).
+        lstm = self.lstm
+        h, c = torch.lstm_cell(x, (state[0][0], state[1][0]), lstm.weight_ih_l0,
+                               lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+        return h, (h.unsqueeze(0), c.unsqueeze(0))
 
     def sequence(self, obs, act, rew, next_obs, lengths: torch.Tensor | None = None):
         """Encode whole sequences: inputs ``[B, T, ·]``; returns contexts ``[B, T + 1, C]``.
@@ -85,7 +161,7 @@ class ContextEncoder(nn.Module):
         """
         b, t = obs.shape[:2]
         x = torch.relu(self.embed(self.transition(obs, act, rew, next_obs)))
-        if lengths is None:
+        if lengths is None or bool((lengths == t).all()):  # nothing to pack
             out, _ = self.lstm(x)
         else:
             packed = nn.utils.rnn.pack_padded_sequence(
@@ -95,6 +171,24 @@ class ContextEncoder(nn.Module):
             out, _ = nn.utils.rnn.pad_packed_sequence(out, batch_first=True, total_length=t)
         c0 = out.new_zeros(b, 1, self.context_dim)
         return torch.cat([c0, out], dim=1)
+
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+_LOG_2 = math.log(2.0)
+
+
+def _log_density_terms(log_std, pre_tanh, z, action_scale) -> torch.Tensor:
+    """Σ over the action of log N(u; mean, std) − log|d a/d u|, with z = (u − mean)/std.
+
+    log N = −z²/2 − log std − log √(2π); log|d a/d u| = log scale + 2·(log 2 − u − softplus(−2u)),
+    the stable tanh Jacobian of ``torch.distributions.TanhTransform``. Written with as few tensor
+    operations as the formula allows: the sampler evaluates it every step, the meta-gradient
+    differentiates it twice.
+    """
+    per_dim = 2.0 * (pre_tanh + nn.functional.softplus(-2.0 * pre_tanh)) - log_std
+    per_dim = torch.addcmul(per_dim, z, z, value=-0.5)
+    constant = pre_tanh.shape[-1] * (_LOG_SQRT_2PI + 2.0 * _LOG_2) + torch.log(action_scale).sum()
+    return per_dim.sum(-1) - constant
 
 
 def squashed_gaussian(
@@ -108,23 +202,18 @@ def squashed_gaussian(
 
     Returns ``(action, log_prob, pre_tanh)``; ``log_prob`` is the density of the squashed action,
     log N(u; mean, std) − Σ log|d a / d u|, with the numerically stable tanh Jacobian of
-    ``torch.distributions.TanhTransform``. Shapes: ``[..., A]`` in, log_prob ``[...]``.
+    ``torch.distributions.TanhTransform``; (u − mean)/std is ε itself, so the Gaussian term is
+    −ε²/2 − log std − log √(2π). Shapes: ``[..., A]`` in, log_prob ``[...]``.
     """
-    std = log_std.exp()
-    pre_tanh = mean + std * eps
-    squashed = torch.tanh(pre_tanh)
-    log_prob = Normal(mean, std).log_prob(pre_tanh)
-    log_prob = log_prob - TanhTransform().log_abs_det_jacobian(pre_tanh, squashed)
-    log_prob = log_prob.sum(-1) - torch.log(action_scale).sum()
-    return action_bias + action_scale * squashed, log_prob, pre_tanh
+    pre_tanh = torch.addcmul(mean, log_std.exp(), eps)
+    action = torch.addcmul(action_bias, action_scale, torch.tanh(pre_tanh))
+    return action, _log_density_terms(log_std, pre_tanh, eps, action_scale), pre_tanh
 
 
 def squashed_gaussian_log_prob(mean, log_std, pre_tanh, action_scale) -> torch.Tensor:
     """log π of the squashed action whose pre-tanh value is ``pre_tanh`` (stable, no atanh)."""
-    squashed = torch.tanh(pre_tanh)
-    log_prob = Normal(mean, log_std.exp()).log_prob(pre_tanh)
-    log_prob = log_prob - TanhTransform().log_abs_det_jacobian(pre_tanh, squashed)
-    return log_prob.sum(-1) - torch.log(action_scale).sum()
+    z = (pre_tanh - mean) * torch.exp(-log_std)
+    return _log_density_terms(log_std, pre_tanh, z, action_scale)
 
 
 class SquashedGaussianPolicy(nn.Module):
@@ -158,7 +247,12 @@ class SquashedGaussianPolicy(nn.Module):
         self.register_buffer("action_bias", (high + low) / 2)
 
     def mean_log_std(self, obs, context) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.body(torch.cat([obs, context], dim=-1)).chunk(2, dim=-1)
+        return self.split_output(self.body(torch.cat([obs, context], dim=-1)))
+
+    @staticmethod
+    def split_output(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The body's ``[..., 2A]`` output as (mean, log-std clamped to [−5, 2])."""
+        mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def forward(self, obs, context, eps):

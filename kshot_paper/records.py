@@ -141,6 +141,16 @@ def summarize(root: str | Path) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def markdown(df: pd.DataFrame, floats: str = "{:.2f}") -> str:
+    """A DataFrame as a GitHub markdown table (no extra dependency)."""
+    def fmt(v):
+        return floats.format(v) if isinstance(v, float) else str(v)
+    head = "| " + " | ".join(map(str, df.columns)) + " |"
+    rule = "| " + " | ".join("---" for _ in df.columns) + " |"
+    rows = ["| " + " | ".join(fmt(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join([head, rule, *rows])
+
+
 if __name__ == "__main__":  # python -m kshot_paper.records runs/
     import sys
 

@@ -7,8 +7,9 @@ task, by the caller passing a fresh encoder state). The same function runs the t
 θ'_i, its context continuing from the trial phase).
 
 All N tasks share one network forward per time step: the acting function receives ``[N, ·]``
-observations and contexts. Environments are stepped in a plain loop (physics, not Python or
-networks, should bound sampling). A task whose episode terminates early (Ant's unhealthy
+observations and contexts. Environments are stepped in a plain loop that writes into
+preallocated buffers, so that besides the physics little but that forward costs (``python -m
+kshot_paper.bench`` measures how much). A task whose episode terminates early (Ant's unhealthy
 state) is frozen — no step, no encoder update — until the others finish that episode; its
 remaining slots are marked invalid, so a phase's arrays are ``[N, E·H]`` with a ``valid`` mask.
 """
@@ -144,60 +145,71 @@ def run_phase(
     t_total = episodes * horizon
     obs_dim = envs[0].observation_space.shape[0]
     act_dim = envs[0].action_space.shape[0]
-    buf = {
-        "obs": np.zeros((n, t_total, obs_dim), np.float32),
-        "act": np.zeros((n, t_total, act_dim), np.float32),
-        "rew": np.zeros((n, t_total), np.float32),
-        "next_obs": np.zeros((n, t_total, obs_dim), np.float32),
-        "valid": np.zeros((n, t_total), bool),
-        "terminated": np.zeros((n, t_total), bool),
-    }
-    eps_buf = torch.zeros(n, t_total, act_dim)
-    pre_buf = torch.zeros(n, t_total, act_dim)
-    ctx_buf = torch.zeros(n, t_total, context.shape[-1])
+    # Time-major buffers, so that step j reads and writes contiguous [N, ·] rows in place
+    # (``obs[j]`` is what the networks see, with no copy); the numpy arrays share their memory
+    # and take the per-env writes. Transposed to [N, E·H, ·] once at the end.
+    obs = torch.zeros(t_total, n, obs_dim)
+    act_buf = torch.zeros(t_total, n, act_dim)
+    rew = torch.zeros(t_total, n)
+    next_obs = torch.zeros(t_total, n, obs_dim)
+    valid = torch.zeros(t_total, n, dtype=torch.bool)
+    terminated = torch.zeros(t_total, n, dtype=torch.bool)
+    eps_buf = torch.zeros(t_total, n, act_dim)
+    pre_buf = torch.zeros(t_total, n, act_dim)
+    ctx_buf = torch.zeros(t_total, n, context.shape[-1])
+    obs_np, rew_np, next_np = obs.numpy(), rew.numpy(), next_obs.numpy()
+    valid_np, term_np = valid.numpy(), terminated.numpy()
     infos: list[list[dict]] = [[] for _ in range(n)]
-    for e in range(episodes):
-        obs = np.empty((n, obs_dim), np.float32)
-        for i, env in enumerate(envs):
-            opts = {"task": tasks[i]} if (tasks is not None and e == 0) else None
-            obs[i], _ = env.reset(seed=int(reset_seeds[e, i]), options=opts)
-        active = np.ones(n, bool)
-        for t in range(horizon):
-            j = e * horizon + t
-            obs_t = torch.from_numpy(obs)
-            eps = noise(n)
-            with torch.no_grad():
-                action, _, pre_tanh = act(obs_t, context, eps)
-            action_np = action.numpy()
-            next_obs = obs.copy()
-            rew = np.zeros(n, np.float32)
-            for i in np.flatnonzero(active):
-                o2, r, term, trunc, info = envs[i].step(action_np[i])
-                next_obs[i], rew[i] = o2, r
-                buf["terminated"][i, j] = term
-                if keep_infos:
-                    infos[i].append(info)
-            buf["obs"][:, j], buf["act"][:, j], buf["rew"][:, j] = obs, action_np, rew
-            buf["next_obs"][:, j], buf["valid"][:, j] = next_obs, active
-            eps_buf[:, j], pre_buf[:, j], ctx_buf[:, j] = eps, pre_tanh, context
-            active_t = torch.from_numpy(active)
-            context, state = contexts.update(
-                state, obs_t, action, torch.from_numpy(rew), torch.from_numpy(next_obs), active_t
-            )
-            active &= ~buf["terminated"][:, j]
-            obs = next_obs
-            if not active.any():
-                break
+    active_np = np.ones(n, bool)
+    active = torch.from_numpy(active_np)  # shares memory: follows the in-place updates
+    with torch.no_grad():
+        for e in range(episodes):
+            j0 = e * horizon
+            for i, env in enumerate(envs):
+                opts = {"task": tasks[i]} if (tasks is not None and e == 0) else None
+                obs_np[j0, i], _ = env.reset(seed=int(reset_seeds[e, i]), options=opts)
+            active_np[:] = True
+            stepping = list(range(n))  # the active tasks' indices
+            for t in range(horizon):
+                j = j0 + t
+                eps = noise(n)
+                action, _, pre_tanh = act(obs[j], context, eps)
+                action_np = action.numpy()
+                if len(stepping) < n:  # a frozen task keeps its state: s' = s
+                    next_np[j] = obs_np[j]
+                ended = False
+                for i in stepping:
+                    o2, r, term, _, info = envs[i].step(action_np[i])
+                    next_np[j, i], rew_np[j, i] = o2, r
+                    if term:
+                        term_np[j, i] = ended = True
+                    if keep_infos:
+                        infos[i].append(info)
+                act_buf[j], eps_buf[j], pre_buf[j], ctx_buf[j] = action, eps, pre_tanh, context
+                valid_np[j] = active_np
+                context, state = contexts.update(state, obs[j], action, rew[j], next_obs[j],
+                                                 active)
+                if ended:
+                    active_np &= ~term_np[j]
+                    stepping = np.flatnonzero(active_np).tolist()
+                    if not stepping:
+                        break
+                if t + 1 < horizon:
+                    obs_np[j + 1] = next_np[j]
+
+    def task_major(x: torch.Tensor) -> torch.Tensor:
+        return x.transpose(0, 1).contiguous()
+
     phase = Phase(
-        obs=torch.from_numpy(buf["obs"]),
-        act=torch.from_numpy(buf["act"]),
-        rew=torch.from_numpy(buf["rew"]),
-        next_obs=torch.from_numpy(buf["next_obs"]),
-        eps=eps_buf,
-        pre_tanh=pre_buf,
-        context=ctx_buf,
-        valid=torch.from_numpy(buf["valid"]),
-        terminated=torch.from_numpy(buf["terminated"]),
+        obs=task_major(obs),
+        act=task_major(act_buf),
+        rew=task_major(rew),
+        next_obs=task_major(next_obs),
+        eps=task_major(eps_buf),
+        pre_tanh=task_major(pre_buf),
+        context=task_major(ctx_buf),
+        valid=task_major(valid),
+        terminated=task_major(terminated),
         episodes=episodes,
         horizon=horizon,
         infos=infos,

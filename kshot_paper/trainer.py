@@ -158,7 +158,7 @@ class KShotTrainer:
         low, high = env.action_space.low, env.action_space.high
         self.action_low, self.action_high = low, high
         self.encoder = ContextEncoder(self.obs_dim, self.act_dim, cfg["context_dim"],
-                                      cfg["embed_dim"])
+                                      cfg["embed_dim"], cfg["encoder_forget_bias"])
         self.policy = SquashedGaussianPolicy(self.obs_dim, ctx_dim, self.act_dim, low, high,
                                              hidden)
         self.q_net = QNetwork(self.obs_dim, self.act_dim, ctx_dim, hidden)
@@ -230,6 +230,10 @@ class KShotTrainer:
 
         return act
 
+    def stacked_theta(self, n: int) -> dict[str, torch.Tensor]:
+        """θ repeated for n tasks (views, still attached to θ): the shape of a stacked θ'."""
+        return {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in self.policy.named_parameters()}
+
     def _seeds(self, episodes: int, n: int) -> np.ndarray:
         return self.rngs.np.integers(0, 2**31 - 1, size=(episodes, n))
 
@@ -251,10 +255,8 @@ class KShotTrainer:
 
     def adapt(self, trial: Phase, create_graph: bool | None = None) -> dict[str, torch.Tensor]:
         """Line 6: θ'_i = U(θ, D̂_i) by eq. (17) (or eq. (12)) on exactly the K·H trial states."""
-        n = trial.n_tasks
-        theta = dict(self.policy.named_parameters())
         if self.cfg["adaptation"] == "none":
-            return {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in theta.items()}
+            return self.stacked_theta(trial.n_tasks)
         estimator = self.cfg["adaptation"]
         noise = trial.eps if estimator == "reparam" else trial.pre_tanh
         first_order = self.cfg["first_order"] if create_graph is None else not create_graph
@@ -289,11 +291,9 @@ class KShotTrainer:
         objective = j_meta
         j_explore = torch.zeros(())
         if cfg["explore_weight"] > 0:
-            theta = dict(self.policy.named_parameters())
-            stacked = {k: v.unsqueeze(0).expand(trial.n_tasks, *v.shape) for k, v in theta.items()}
             j_explore = adapt_eqs.critic_meta_objective(
-                stacked, self.policy, self.q_net, trial.obs, trial.context, trial.eps,
-                self.alpha, mask=trial.valid)
+                self.stacked_theta(trial.n_tasks), self.policy, self.q_net, trial.obs,
+                trial.context, trial.eps, self.alpha, mask=trial.valid)
             objective = objective + cfg["explore_weight"] * j_explore
         check_finite("the meta-objective (eq. 5/17)", meta_objective=objective)
         self.policy_opt.zero_grad(set_to_none=True)
@@ -363,9 +363,7 @@ class KShotTrainer:
         ctx = ctx_all[:, :-1].detach()
         trial_mask = batch["mask"] & ~batch["is_test"]
         test_mask = batch["mask"] & batch["is_test"]
-        n = ctx.shape[0]
-        theta = dict(self.policy.named_parameters())
-        stacked = {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in theta.items()}
+        stacked = self.stacked_theta(ctx.shape[0])
         if cfg["adaptation"] == "none":
             params = stacked
         else:
@@ -433,8 +431,7 @@ class KShotTrainer:
         seeds = self._seeds(1, n)
         det = cfg["eval_deterministic"]
         test = self.run_adapted(self.eval_envs, params, carry, det, seeds)
-        theta = {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in self.policy.named_parameters()}
-        test_un = self.run_adapted(self.eval_envs, theta, carry, det, seeds)
+        test_un = self.run_adapted(self.eval_envs, self.stacked_theta(n), carry, det, seeds)
         metrics = {"test/return": float(test.episode_returns().mean()),
                    "test/return_unadapted": float(test_un.episode_returns().mean())}
         for k, r in enumerate(trial.episode_returns().mean(0).tolist(), start=1):

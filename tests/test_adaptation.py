@@ -262,12 +262,13 @@ def test_adapt_tasks_equals_separate_adapt_calls(estimator):
             by_hand = {k: p + INNER_LR * g
                        for (k, p), g in zip(policy.named_parameters(), grads, strict=True)}
         for name in separate:
-            torch.testing.assert_close(adapted[name][i], separate[name], rtol=0, atol=0)
+            # adapt_tasks takes all steps in one batched pass: equal up to summation order.
+            torch.testing.assert_close(adapted[name][i], separate[name], rtol=1e-12, atol=1e-15)
             torch.testing.assert_close(adapted[name][i], by_hand[name], rtol=1e-10, atol=1e-12)
     reference = adapt_tasks_reference(policy, q_net, obs, ctx, noise, INNER_LR, ALPHA_TEMP,
                                       estimator=estimator, mask=mask)
     for name in reference:
-        torch.testing.assert_close(adapted[name], reference[name], rtol=0, atol=0)
+        torch.testing.assert_close(adapted[name], reference[name], rtol=1e-12, atol=1e-15)
 
 
 def test_batched_policy_equals_per_task_functional_call():

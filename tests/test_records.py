@@ -1,0 +1,78 @@
+"""Sacred records read back for the figures, and the exploration measures of Fig. 3."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from sacred.observers import FileStorageObserver
+
+from kshot_paper import analysis, records
+from kshot_paper.train import ex
+
+
+@pytest.fixture(scope="module")
+def record_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    obs = FileStorageObserver(str(root))
+    ex.observers.append(obs)
+    try:
+        r = ex.run(named_configs=["nav2d", "smoke"], config_updates={"progress": False},
+                   options={"--loglevel": "ERROR"})
+    finally:
+        ex.observers.remove(obs)
+    return root, r
+
+
+def test_record_round_trips_config_metrics_info_and_trajectories(record_dir):
+    root, run = record_dir
+    (rec,) = records.load_records(root)
+    assert rec.config["seed"] == run.config["seed"]
+    assert rec.info["final_eval"]["test/return"] == pytest.approx(run.result)
+    curve = rec.metric("test/return")
+    assert curve.value.iloc[-1] == pytest.approx(run.result)
+    assert list(curve.step) == sorted(curve.step)  # steps are environment steps, increasing
+    assert len(rec.trajectories) == run.config["n_eval_tasks"]
+    first = rec.trajectories[0]
+    assert len(first["trials"]) == run.config["trials"]
+    assert len(first["test"]["obs"]) == run.config["horizon"] + 1
+    assert first["test"]["return"] == pytest.approx(sum(first["test"]["rewards"]))
+
+
+def test_final_table_and_summary_report_each_run(record_dir):
+    root, run = record_dir
+    recs = records.load_records(root)
+    table = records.final_table(recs)
+    assert table.loc[0, "mean"] == pytest.approx(run.result)
+    assert table.loc[0, "adaptation_steps_per_task"] == run.config["trials"] * run.config[
+        "horizon"]
+    summary = records.summarize(root)
+    assert summary.loc[0, "status"] == "COMPLETED"
+    md = records.markdown(table)
+    assert md.splitlines()[1].startswith("| ---") and len(md.splitlines()) == 3
+
+
+def test_load_record_names_the_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        records.load_record(tmp_path)
+
+
+def test_quadrants_follow_the_nearest_corner_goal():
+    assert [analysis.quadrant(p) for p in ([1, 1], [-1, 1], [-1, -1], [1, -1])] == [0, 1, 2, 3]
+
+
+def test_heads_into_uses_the_farthest_point_and_ignores_the_zero_area():
+    out_and_back = np.array([[0, 0], [0.5, 0.5], [1.0, 1.0], [0.2, -0.1]])
+    assert analysis.heads_into(out_and_back) == 0
+    assert analysis.heads_into(np.array([[0, 0], [0.1, -0.1], [0.2, 0.1]])) is None
+
+
+def test_exploration_summary_counts_distinct_trials_and_test_in_goal():
+    def ep(*xy):
+        return {"obs": [[0.0, 0.0, 1.0], *[[x, y, 0.0] for x, y in xy]]}
+
+    structured = {"task": {"goal": [-2.0, -2.0]},
+                  "trials": [ep((2, 2)), ep((-2, 2)), ep((2, -2))], "test": ep((-2, -2))}
+    repeated = {"task": {"goal": [2.0, 2.0]},
+                "trials": [ep((2, 2)), ep((2, 2)), ep((-2, 2))], "test": ep((2, 2))}
+    s = analysis.exploration_summary([structured, repeated])
+    assert s == {"distinct_trials": 0.5, "test_in_goal": 1.0, "structured": 0.5, "tasks": 2}
+    assert isinstance(analysis.exploration_table([]), pd.DataFrame)
