@@ -30,11 +30,12 @@ class Job:
     parameters: dict
 
 
-def plan(preset: str, out: Path, figures: Path, only: list[str] | None = None) -> list[Job]:
+def plan(preset: str, out: Path, figures: Path, only: list[str] | None = None,
+         records: Path | None = None) -> list[Job]:
     """The notebooks of one preset, in order (the figures notebook last)."""
     if preset not in PRESETS:
         raise ValueError(f"preset={preset!r} is not allowed; choose one of {list(PRESETS)}")
-    records = out / "records"
+    records = out / "records" if records is None else records
     common = {"preset": preset, "figures_dir": str(figures)}
     jobs = [Job("bias_analysis", "bias_analysis.ipynb",
                 {**common, "summary_path": str(out / "bias_summary.json")}),
@@ -83,17 +84,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--figures", default=None, help="figure folder (default figures/, "
                     "runs/smoke/figures for smoke)")
     ap.add_argument("--only", nargs="*", default=None, help="run only these notebooks")
+    ap.add_argument("--records", default=None, help="sacred records (default <out>/records); "
+                    "e.g. --only figures --records records/quick redraws the committed figures")
     args = ap.parse_args(argv)
     if args.preset not in PRESETS:
         ap.error(f"--preset {args.preset!r} is not allowed; choose one of {list(PRESETS)}")
     out = Path(args.out) if args.out else ROOT / "runs" / args.preset
     default_fig = out / "figures" if args.preset == "smoke" else ROOT / "figures"
     figures = Path(args.figures) if args.figures else default_fig
-    jobs = plan(args.preset, out.resolve(), figures.resolve(), args.only)
+    records = Path(args.records).resolve() if args.records else out.resolve() / "records"
+    jobs = plan(args.preset, out.resolve(), figures.resolve(), args.only, records)
     t0 = time.perf_counter()
     run_jobs(jobs, out.resolve())
     print(f"\nall {len(jobs)} notebooks done in {time.perf_counter() - t0:.0f} s"
-          f"\n  figures:   {figures.resolve()}\n  records:   {(out / 'records').resolve()}"
+          f"\n  figures:   {figures.resolve()}\n  records:   {records}"
           f"\n  notebooks: {(out / 'executed').resolve()}")
 
 
