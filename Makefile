@@ -10,7 +10,7 @@ PRESET ?= quick
 
 env: $(STAMP)
 
-$(STAMP): environment.lock pyproject.toml
+$(STAMP): environment.lock
 	@echo ">>> creating $(VENV) from environment.lock (first time only; a few minutes)"
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	set -o pipefail; $(PY) -m pip install --quiet --disable-pip-version-check --require-hashes --no-deps -r environment.lock 2>&1 \
