@@ -123,7 +123,8 @@ def test_first_order_equals_detached_adapted_params():
 
 
 def test_meta_gradient_of_quadratic_inner_objective():
-    """Eq. (4): for J_in = ½θᵀAθ + gᵀθ, ∇_θ J_out(θ') = (I + inner_lr·A) ∇J_out(θ')."""
+    """Eq. (4) with the step of Eq. (11): for J_in = ½θᵀAθ + gᵀθ, θ' = θ + inner_lr ∇J_in and
+    ∇_θ J_out(θ') = (I + inner_lr·A) ∇J_out(θ')."""
     g = torch.Generator().manual_seed(0)
     params = {"w": torch.randn(3, generator=g, dtype=DT, requires_grad=True),
               "m": torch.randn(2, 2, generator=g, dtype=DT, requires_grad=True)}
@@ -175,7 +176,8 @@ def _flat_meta_objective():
 
 
 def test_meta_gradient_passes_gradcheck():
-    """Eq. (4)/(17): autograd's ∇_θ J_out(U(θ)) equals finite differences (float64)."""
+    """Eq. (4)/(15)/(17): autograd's ∇_θ J_out(U(θ)) through the reparameterized step equals
+    finite differences (float64)."""
     meta, theta0 = _flat_meta_objective()
     assert torch.autograd.gradcheck(meta, (theta0.clone().requires_grad_(),))
 
