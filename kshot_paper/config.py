@@ -42,9 +42,11 @@ for _mj in ("cheetah_dir", "cheetah_vel", "ant_dir"):
                   "replay_meta_updates": 1,
                   "eval_every": 2, "n_eval_tasks": 2, "checkpoint_every": 1,
                   "hidden": (32, 32), "context_dim": 16, "embed_dim": 16, "horizon": 20},
-        # ~6 min on one idle core (measured); off-policy meta-updates give θ 500 steps
-        "quick": {"n_iterations": 50, "n_tasks": 6, "critic_updates": 30, "batch_sequences": 4,
-                  "replay_meta_updates": 10, "eval_every": 5, "n_eval_tasks": 6,
+        # N = 6 tasks and 30 critic updates an iteration (1 update per 120 env steps) left even
+        # the oracle at random-level returns after 180 k steps; 2 tasks and 100 updates of 2
+        # sequences (1 per 12 steps) let the oracle run within 50 iterations (measured).
+        "quick": {"n_iterations": 80, "n_tasks": 2, "critic_updates": 100, "batch_sequences": 2,
+                  "replay_meta_updates": 25, "eval_every": 10, "n_eval_tasks": 6,
                   "checkpoint_every": 10, **_MJ_NET},
         "paper": {"n_iterations": 2000, "n_tasks": 20, "critic_updates": 100,
                   "batch_sequences": 16, "eval_every": 50, "n_eval_tasks": 20,
