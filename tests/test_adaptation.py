@@ -8,6 +8,7 @@ import copy
 
 import pytest
 import torch
+from helpers import DT, make_data, make_nets
 from torch.func import functional_call
 
 from kshot_paper.adaptation import (
@@ -21,30 +22,10 @@ from kshot_paper.adaptation import (
     reparam_adaptation_objective,
     score_adaptation_objective,
 )
-from kshot_paper.networks import ContextEncoder, QNetwork, SquashedGaussianPolicy
+from kshot_paper.networks import ContextEncoder
 
-DT = torch.float64
 ALPHA_TEMP = 0.3
 INNER_LR = 0.5
-
-
-def make_nets(obs_dim=3, ctx_dim=2, act_dim=2, hidden=(5,), seed=0):
-    torch.manual_seed(seed)
-    low, high = [-1.0] * act_dim, [2.0] * act_dim
-    policy = SquashedGaussianPolicy(obs_dim, ctx_dim, act_dim, low, high, hidden).to(DT)
-    q_net = QNetwork(obs_dim, act_dim, ctx_dim, hidden).to(DT)
-    return policy, q_net
-
-
-def make_data(policy, n, m, seed=1):
-    """``[N, M, ·]`` states, contexts, noise and the pre-tanh actions that noise gives."""
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(n, m, policy.obs_dim, generator=g, dtype=DT)
-    ctx = torch.randn(n, m, policy.context_dim, generator=g, dtype=DT)
-    eps = torch.randn(n, m, policy.act_dim, generator=g, dtype=DT)
-    with torch.no_grad():
-        _, _, pre_tanh = policy(obs, ctx, eps)
-    return obs, ctx, eps, pre_tanh
 
 
 def theta_of(policy):

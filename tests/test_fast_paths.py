@@ -10,6 +10,7 @@ loop it replaced. Networks are tiny and float64 so that the comparisons can be t
 import numpy as np
 import pytest
 import torch
+from helpers import DT, LineEnv, make_data, make_nets
 from torch.func import functional_call, vmap
 
 from kshot_paper import adaptation
@@ -23,7 +24,6 @@ from kshot_paper.adaptation import (
 )
 from kshot_paper.networks import (
     ContextEncoder,
-    QNetwork,
     ReLU,
     SquashedGaussianPolicy,
     _ReLUConstantMask,
@@ -31,25 +31,7 @@ from kshot_paper.networks import (
 )
 from kshot_paper.sampler import EncoderContext, Phase, run_phase
 
-DT = torch.float64
 ALPHA_TEMP, INNER_LR = 0.3, 0.5
-
-
-def make_nets(obs_dim=3, ctx_dim=2, act_dim=2, hidden=(6, 5), seed=0):
-    torch.manual_seed(seed)
-    low, high = [-1.0] * act_dim, [2.0] * act_dim
-    policy = SquashedGaussianPolicy(obs_dim, ctx_dim, act_dim, low, high, hidden).to(DT)
-    return policy, QNetwork(obs_dim, act_dim, ctx_dim, hidden).to(DT)
-
-
-def make_data(policy, n, m, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(n, m, policy.obs_dim, generator=g, dtype=DT)
-    ctx = torch.randn(n, m, policy.context_dim, generator=g, dtype=DT)
-    eps = torch.randn(n, m, policy.act_dim, generator=g, dtype=DT)
-    with torch.no_grad():
-        _, _, pre_tanh = policy(obs, ctx, eps)
-    return obs, ctx, eps, pre_tanh
 
 
 def close(a, b, rtol=1e-11, atol=1e-13):
@@ -67,7 +49,7 @@ def test_batched_adaptation_gives_the_reference_values_and_meta_gradients(
     """Eq. (17)/(12) and eq. (4): θ'_i and ∇_θ J_out(θ'(θ)) of the batched step equal the loop's,
     with a mask (one task fully masked) and whether the tasks go in one pass or in groups."""
     monkeypatch.setattr(adaptation, "ROWS_PER_PASS", rows_per_pass)
-    policy, q_net = make_nets()
+    policy, q_net = make_nets(hidden=(6, 5))
     n, m = 5, 7
     obs, ctx, eps, pre_tanh = make_data(policy, n, m)
     noise = eps if estimator == "reparam" else pre_tanh
@@ -102,7 +84,7 @@ def test_batched_adaptation_gives_the_reference_values_and_meta_gradients(
 
 def test_batched_first_order_step_has_the_identity_jacobian():
     """first_order=True: same θ' as the full step, and the meta-gradient is ∇_θ' J_out."""
-    policy, q_net = make_nets()
+    policy, q_net = make_nets(hidden=(6, 5))
     obs, ctx, eps, _ = make_data(policy, 3, 6)
     t_obs, t_ctx, t_eps, _ = make_data(policy, 3, 4, seed=2)
     full = adapt_tasks(policy, q_net, obs, ctx, eps, INNER_LR, ALPHA_TEMP)
@@ -128,7 +110,7 @@ class _PolicyOfAnotherType(SquashedGaussianPolicy):
 def test_batched_matmul_policy_equals_vmap_over_functional_call():
     """The test phase's N policies θ'_i: batched matmuls = vmap(functional_call), values and
     gradients with respect to the stacked parameters."""
-    policy, _ = make_nets()
+    policy, _ = make_nets(hidden=(6, 5))
     generic = _PolicyOfAnotherType(policy.obs_dim, policy.context_dim, policy.act_dim,
                                    [-1.0] * 2, [2.0] * 2, (6, 5)).to(DT)
     generic.load_state_dict(policy.state_dict())
@@ -201,27 +183,6 @@ def test_relu_with_constant_mask_works_under_vmap():
 
 
 # --------------------------------------------------------------------------- the sampler
-
-
-class LineEnv:
-    """A deterministic 1-D env that terminates past ``limit`` (as Ant's unhealthy state does)."""
-
-    def __init__(self, limit=None):
-        import gymnasium as gym
-
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self.limit = limit
-
-    def reset(self, seed=None, options=None):
-        self.x, self.t = float(seed % 7) / 10, 0
-        return np.array([self.x, 0.0]), {}
-
-    def step(self, a):
-        self.x += float(a[0])
-        self.t += 1
-        term = self.limit is not None and self.x > self.limit
-        return np.array([self.x, self.t]), self.x, term, False, {"t": self.t}
 
 
 def reference_run_phase(envs, act, contexts, state, context, episodes, horizon, reset_seeds,

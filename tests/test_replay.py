@@ -2,31 +2,11 @@
 
 import numpy as np
 import torch
+from helpers import LineEnv
 
 from kshot_paper.networks import ContextEncoder
 from kshot_paper.replay import SequenceReplay, bootstrap_inputs, concat_phases
 from kshot_paper.sampler import EncoderContext, Phase, run_phase
-
-
-class LineEnv:
-    """A deterministic 1-D env: obs = (position, step); terminates when position > limit."""
-
-    def __init__(self, limit=None):
-        import gymnasium as gym
-
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self.limit = limit
-
-    def reset(self, seed=None, options=None):
-        self.x, self.t = float(seed % 7) / 10, 0
-        return np.array([self.x, 0.0], np.float32), {}
-
-    def step(self, a):
-        self.x += float(a[0])
-        self.t += 1
-        term = self.limit is not None and self.x > self.limit
-        return np.array([self.x, self.t], np.float32), self.x, term, False, {}
 
 
 def _phase(envs, encoder, episodes=2, horizon=5, seed=0):
