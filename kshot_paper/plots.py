@@ -16,10 +16,12 @@ import numpy as np
 import seaborn as sns
 from matplotlib.patches import Circle, Polygon
 
-from kshot_paper.records import Record, curves
+from kshot_paper.records import METHOD_LABELS, Record, curves
 
 GOALS = np.array([[2.0, 2.0], [-2.0, 2.0], [-2.0, -2.0], [2.0, -2.0]])
 TRIAL_COLOURS = sns.color_palette("Set2", 8)
+# one colour per method in every figure
+METHOD_COLOURS = dict(zip(METHOD_LABELS.values(), sns.color_palette("tab10"), strict=False))
 
 
 def save(fig, name: str, figures_dir: str | Path = "figures") -> list[Path]:
@@ -38,8 +40,11 @@ def learning_curves(records: list[Record], ax, metric: str = "test/return"):
     if df.empty:
         ax.text(0.5, 0.5, "no records", ha="center", transform=ax.transAxes)
         return ax
-    sns.lineplot(data=df, x="env_steps", y="value", hue="method", errorbar="sd", ax=ax,
-                 marker="o", markersize=3)
+    order = [m for m in METHOD_COLOURS if m in set(df.method)]
+    order += sorted(set(df.method) - set(order))
+    palette = {m: METHOD_COLOURS.get(m, "grey") for m in order}
+    sns.lineplot(data=df, x="env_steps", y="value", hue="method", hue_order=order,
+                 palette=palette, errorbar="sd", ax=ax, marker="o", markersize=3)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("test-phase return (held-out tasks)")
     return ax
