@@ -5,6 +5,11 @@ into* the quadrant that holds the point of the episode farthest from its start (
 that never leaves the zero-reward area, ‖x‖₁ < 0.5, heads nowhere). The exploration of a task
 is *structured* when its K trial episodes head into K different quadrants and the test episode
 ends in the goal's quadrant.
+
+The environment allows a second kind of search: the zero area is small (a diamond of radius 0.5),
+so one episode can probe several quadrants' rewarded regions within a few steps each. The search
+measures (:func:`search_summary`) follow the quadrants whose rewarded region (outside the zero
+area) the trials *enter*, in order, and when the goal's region is first entered.
 """
 
 from __future__ import annotations
@@ -51,12 +56,80 @@ def exploration_summary(trajectories: list[dict]) -> dict[str, float]:
             "structured": sum(both) / n, "tasks": len(trajectories)}
 
 
+def entered_quadrants(episode_xy: np.ndarray) -> list[int]:
+    """Quadrants whose rewarded region the episode enters, in order of first entry.
+
+    A point counts once it is outside the zero area (‖x‖₁ ≥ 0.5); a point on an axis belongs to
+    both quadrants it separates (as in the reward), the one listed first being ``quadrant``'s.
+    """
+    order: list[int] = []
+    for x, y in np.asarray(episode_xy, dtype=float)[:, :2]:
+        if abs(x) + abs(y) < ZERO_AREA_L1:
+            continue
+        here = [quadrant((x, y))]
+        if x == 0.0:
+            here.append(quadrant((-1.0, y)) if here[0] in (0, 3) else quadrant((1.0, y)))
+        if y == 0.0:
+            here.append(quadrant((x, -1.0)) if here[0] in (0, 1) else quadrant((x, 1.0)))
+        order.extend(q for q in here if q not in order)
+    return order
+
+
+def search_summary(trajectories: list[dict]) -> dict[str, float]:
+    """How the K trials searched for the goal, over the evaluated tasks of a nav2d run.
+
+    ``found``: some trial entered the goal's rewarded region; ``found_in_trial_1``: the first
+    trial did; ``empty_before_goal``: mean number of distinct other quadrants entered (over
+    all trials) before the goal's region was first entered, over the tasks where it was found;
+    ``revisits_before_goal``: fraction of those tasks where a trial entered an empty quadrant
+    that an earlier trial had already entered (a search that forgets); ``found_and_test_in_goal``:
+    found, and the test episode ends in the goal's quadrant.
+    """
+    found, first, empties, revisits, solved = [], [], [], [], []
+    for t in trajectories:
+        goal = quadrant(t["task"]["goal"])
+        seen: set[int] = set()
+        revisit, hit = False, None
+        for k, episode in enumerate(t["trials"]):
+            entries = entered_quadrants(np.asarray(episode["obs"]))
+            before = entries[:entries.index(goal)] if goal in entries else entries
+            revisit = revisit or bool(seen & set(before))
+            seen |= set(before)
+            if goal in entries:
+                hit = k
+                break
+        found.append(hit is not None)
+        first.append(hit == 0)
+        in_goal = quadrant(np.asarray(t["test"]["obs"])[-1]) == goal
+        solved.append(hit is not None and in_goal)
+        if hit is not None:
+            empties.append(len(seen))
+            revisits.append(revisit)
+    n = max(len(trajectories), 1)
+    return {"found": sum(found) / n, "found_in_trial_1": sum(first) / n,
+            "empty_before_goal": float(np.mean(empties)) if empties else float("nan"),
+            "revisits_before_goal": float(np.mean(revisits)) if revisits else float("nan"),
+            "found_and_test_in_goal": sum(solved) / n, "tasks": len(trajectories)}
+
+
 def exploration_table(records) -> pd.DataFrame:
     """:func:`exploration_summary` per nav2d record, then the mean per method."""
-    rows = [{"method": r.label, "seed": r.config.get("seed"),
-             **exploration_summary(r.trajectories)} for r in records if r.trajectories]
+    return _per_method(records, exploration_summary,
+                       ["distinct_trials", "test_in_goal", "structured"])
+
+
+def search_table(records) -> pd.DataFrame:
+    """:func:`search_summary` per nav2d record, then the mean per method."""
+    return _per_method(records, search_summary,
+                       ["found", "found_in_trial_1", "empty_before_goal",
+                        "revisits_before_goal", "found_and_test_in_goal"])
+
+
+def _per_method(records, summary, columns: list[str]) -> pd.DataFrame:
+    rows = [{"method": r.label, "seed": r.config.get("seed"), **summary(r.trajectories)}
+            for r in records if r.trajectories]
     if not rows:
-        return pd.DataFrame(columns=["method", "distinct_trials", "test_in_goal", "structured"])
+        return pd.DataFrame(columns=["method", *columns])
     df = pd.DataFrame(rows)
-    return (df.groupby("method")[["distinct_trials", "test_in_goal", "structured", "tasks"]]
+    return (df.groupby("method")[[*columns, "tasks"]]
               .mean().assign(seeds=df.groupby("method").seed.count()).reset_index())

@@ -76,3 +76,31 @@ def test_exploration_summary_counts_distinct_trials_and_test_in_goal():
     s = analysis.exploration_summary([structured, repeated])
     assert s == {"distinct_trials": 0.5, "test_in_goal": 1.0, "structured": 0.5, "tasks": 2}
     assert isinstance(analysis.exploration_table([]), pd.DataFrame)
+
+
+def test_entered_quadrants_lists_first_entries_outside_the_zero_area_in_order():
+    path = np.array([[0, 0], [0.3, 0.1], [0.6, 0.2], [0.1, 0.1], [-0.4, -0.4], [0.7, 0.1]])
+    # (0.3, 0.1) is in the zero area; quadrant 0 is entered again at the end: listed once
+    assert analysis.entered_quadrants(path) == [0, 2]
+    # a point on the positive y axis outside the zero area is in quadrants 0 and 1
+    assert analysis.entered_quadrants(np.array([[0, 0], [0.0, 0.8]])) == [0, 1]
+
+
+def test_search_summary_finds_the_trial_of_discovery_and_revisits():
+    def ep(*xy):
+        return {"obs": [[0.0, 0.0, 1.0], *[[x, y, 0.0] for x, y in xy]]}
+
+    # within trial 1: quadrant 0 (empty), then 1 (empty), then the goal's 2: found in trial 1
+    within = {"task": {"goal": [-2.0, -2.0]}, "trials": [ep((1, 1), (-1, 1), (-1, -1))] * 3,
+              "test": ep((-2, -2))}
+    # trial 1 and trial 2 both try the empty quadrant 0 (a revisit), trial 3 finds the goal;
+    # the test ends elsewhere
+    forgets = {"task": {"goal": [2.0, -2.0]},
+               "trials": [ep((1, 1)), ep((1, 1)), ep((1, -1))], "test": ep((1, 1))}
+    never = {"task": {"goal": [2.0, 2.0]}, "trials": [ep((-1, -1))] * 3, "test": ep((-2, -2))}
+    s = analysis.search_summary([within, forgets, never])
+    assert s["found"] == 2 / 3 and s["found_in_trial_1"] == 1 / 3
+    assert s["empty_before_goal"] == 1.5  # 2 empty quadrants, then 1
+    assert s["revisits_before_goal"] == 0.5
+    assert s["found_and_test_in_goal"] == 1 / 3 and s["tasks"] == 3
+    assert set(analysis.search_table([]).columns) >= {"found", "found_and_test_in_goal"}
