@@ -351,43 +351,66 @@ class KShotTrainer:
         soft_update(self.v_target, self.v_net, cfg["delta"])
         return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
 
-    def replay_meta_update(self, batch, ctx_all) -> dict[str, float]:
+    def replay_meta_update(self, batch, ctx_all, split: bool = True) -> dict[str, float]:
         """Extra meta-updates from D (an off-policy addition to Algorithm 1, as PEARL trains
         from replay): θ'_i = U(θ, trial part of sequence i) by eq. (17), then the critic outer
         objective on its test part, plus ``explore_weight`` · J^SAC(θ) on the trial part.
 
         The stored sequences were sampled by older policies, so ε is drawn afresh (eq. 17's
-        ε_i ~ N(0, 1)); the contexts are the current encoder's, detached.
+        ε_i ~ N(0, 1)); the contexts are the current encoder's, detached. When no sequence of
+        the batch ended early, its trial part is exactly the first K·H slots and its test part
+        the rest: both are then cut out (``split``) rather than masked, which computes the
+        same objectives (tested) on a quarter to three quarters of the states.
         """
         cfg = self.cfg
         ctx = ctx_all[:, :-1].detach()
-        trial_mask = batch["mask"] & ~batch["is_test"]
-        test_mask = batch["mask"] & batch["is_test"]
+        obs = batch["obs"]
+        # every draw on the full shape, so that the split and the masked path see the same ε
+        noise = (torch.randn(*batch["act"].shape, generator=self.rngs.torch)
+                 if cfg["adaptation"] != "none" else None)
+        eps = torch.randn(*batch["act"].shape, generator=self.rngs.torch)
+        cut = self._trial_length(batch) if split else None
+        if cut is None:
+            trial = test = slice(None)
+            trial_mask = batch["mask"] & ~batch["is_test"]
+            test_mask = batch["mask"] & batch["is_test"]
+        else:
+            trial, test = slice(None, cut), slice(cut, None)
+            trial_mask = test_mask = None
         stacked = self.stacked_theta(ctx.shape[0])
         if cfg["adaptation"] == "none":
             params = stacked
         else:
-            noise = torch.randn(*batch["act"].shape, generator=self.rngs.torch)
+            noise = noise[:, trial]
             if cfg["adaptation"] == "score":
-                noise = self.policy(batch["obs"], ctx, noise)[2].detach()
+                noise = self.policy(obs[:, trial], ctx[:, trial], noise)[2].detach()
             params = adapt_eqs.adapt_tasks(
-                self.policy, self.q_net, batch["obs"], ctx, noise, inner_lr=cfg["inner_lr"],
-                alpha_temp=self.alpha, estimator=cfg["adaptation"],
+                self.policy, self.q_net, obs[:, trial], ctx[:, trial], noise,
+                inner_lr=cfg["inner_lr"], alpha_temp=self.alpha, estimator=cfg["adaptation"],
                 first_order=cfg["first_order"], mask=trial_mask)
-        eps = torch.randn(*batch["act"].shape, generator=self.rngs.torch)
-        j_meta = adapt_eqs.critic_meta_objective(params, self.policy, self.q_net, batch["obs"],
-                                                 ctx, eps, self.alpha, mask=test_mask)
+        j_meta = adapt_eqs.critic_meta_objective(params, self.policy, self.q_net, obs[:, test],
+                                                 ctx[:, test], eps[:, test], self.alpha,
+                                                 mask=test_mask)
         objective = j_meta
         if cfg["explore_weight"] > 0:
             objective = objective + cfg["explore_weight"] * adapt_eqs.critic_meta_objective(
-                stacked, self.policy, self.q_net, batch["obs"], ctx, eps, self.alpha,
-                mask=trial_mask)
+                stacked, self.policy, self.q_net, obs[:, trial], ctx[:, trial], eps[:, trial],
+                self.alpha, mask=trial_mask)
         check_finite("the replay meta-update", meta_objective=objective)
         self.policy_opt.zero_grad(set_to_none=True)
         (-objective).backward()
         self._clip(self.policy.parameters())
         self.policy_opt.step()
         return {"loss/meta_replay": -float(j_meta.detach())}
+
+    def _trial_length(self, batch) -> int | None:
+        """K·H if every sequence of the batch is complete (trials first, then the test)."""
+        cut = self.cfg["trials"] * self.cfg["horizon"]
+        if not bool(batch["mask"].all()):
+            return None
+        if batch["is_test"][:, :cut].any() or not batch["is_test"][:, cut:].all():
+            return None
+        return cut
 
     def _clip(self, params) -> None:
         if self.cfg["max_grad_norm"] > 0:

@@ -1,5 +1,6 @@
 """Algorithm 1 end to end at the smoke preset: budgets, references, determinism, resume, faults."""
 
+import copy
 import json
 import os
 import signal
@@ -207,3 +208,43 @@ def test_tuned_temperature_moves_towards_the_target_entropy(target, direction):
     fixed = KShotTrainer({**cfg, "target_entropy": None})
     fixed.iterate()
     assert fixed.alpha == cfg["alpha_temp"]
+
+
+def _smoke_cfg(bench="nav2d", **updates):
+    return dict(ex.run(named_configs=[bench, "smoke"], config_updates={
+        **QUIET, "n_iterations": 1, **updates}, options={"--loglevel": "ERROR"}).config)
+
+
+@pytest.mark.parametrize("adaptation", ["reparam", "score", "none"])
+def test_replay_meta_update_split_equals_masked_path(adaptation):
+    """Cutting the trial and test parts out of complete sequences gives the masked update."""
+    cfg = _smoke_cfg(adaptation=adaptation)
+    tr = KShotTrainer(cfg)
+    tr.iterate()  # fills D with complete nav2d sequences (nav2d never terminates)
+    batch, ctx_all = tr.replay_batch()
+    assert tr._trial_length(batch) == cfg["trials"] * cfg["horizon"]
+    start = copy.deepcopy(tr.state_dict())  # state_dict() holds the live tensors
+    after = {}
+    for split in (True, False):
+        tr.load_state_dict(copy.deepcopy(start))
+        out = tr.replay_meta_update(batch, ctx_all.detach(), split=split)
+        # compare the (clipped) gradients: Adam's first step is ±lr for any gradient, so the
+        # parameters would amplify rounding in gradient entries near zero
+        after[split] = ({k: v.grad.clone() for k, v in tr.policy.named_parameters()}, out)
+    (g_split, o_split), (g_mask, o_mask) = after[True], after[False]
+    assert o_split["loss/meta_replay"] == pytest.approx(o_mask["loss/meta_replay"], rel=1e-5)
+    assert max(float(g.abs().max()) for g in g_mask.values()) > 0
+    for k in g_mask:
+        torch.testing.assert_close(g_split[k], g_mask[k], rtol=1e-4, atol=1e-6)
+
+
+def test_replay_meta_update_masks_when_a_sequence_ended_early():
+    """An Ant sequence cut short by a termination is not split at K·H."""
+    tr = KShotTrainer(_smoke_cfg())
+    tr.iterate()
+    batch, _ = tr.replay_batch()
+    short = {**batch, "mask": batch["mask"].clone()}
+    short["mask"][0, -5:] = False
+    assert tr._trial_length(short) is None
+    moved = {**batch, "is_test": torch.roll(batch["is_test"], 1, dims=1)}
+    assert tr._trial_length(moved) is None
