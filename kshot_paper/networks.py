@@ -4,8 +4,9 @@
   fed through an LSTM; the context c_t is the LSTM output, deterministic, with c_0 = 0.
 * :class:`SquashedGaussianPolicy` π_θ(a|s,c) — a Gaussian on [s, c], squashed by tanh into the
   action box, with the reparameterized action a = μ_θ(ε; s|c), ε ~ N(0, I).
-* :class:`QNetwork` Q_ψ(s,a|c) and :class:`ValueNetwork` V_η(s|c); the target V̂_η' is a copy of
-  V_η updated by :func:`soft_update` (Algorithm 1, line 16).
+* :class:`QNetwork` Q_ψ(s,a|c) (or :class:`TwinQNetwork`, the minimum of two) and
+  :class:`ValueNetwork` V_η(s|c); the target V̂_η' is a copy of V_η updated by
+  :func:`soft_update` (Algorithm 1, line 16).
 
 Context convention used everywhere in the package: for a task sequence of transitions
 x_0, x_1, ..., x_{T-1} (x_t = (s_t, a_t, r_t, s_{t+1})), ``contexts[t]`` is the encoding of
@@ -279,6 +280,27 @@ class QNetwork(nn.Module):
 
     def forward(self, obs, act, context) -> torch.Tensor:
         return self.body(torch.cat([obs, act, context], dim=-1)).squeeze(-1)
+
+
+class TwinQNetwork(nn.Module):
+    """Two critics Q_ψ1, Q_ψ2 whose minimum is the Q used everywhere (SAC's clipped double Q).
+
+    An addition to the paper's single Q_ψ (the SAC paper it builds on trains two): every use of
+    Q as a value (the V target of eq. (10), the adaptation step (17), the meta-objective) sees
+    ``forward`` = min(Q_ψ1, Q_ψ2), which counters the overestimation a policy climbing one
+    critic's errors produces; L^Q (eq. 9) trains each head on the same target (``both``).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256)):
+        super().__init__()
+        self.q1 = QNetwork(obs_dim, act_dim, context_dim, hidden)
+        self.q2 = QNetwork(obs_dim, act_dim, context_dim, hidden)
+
+    def both(self, obs, act, context) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.q1(obs, act, context), self.q2(obs, act, context)
+
+    def forward(self, obs, act, context) -> torch.Tensor:
+        return torch.minimum(*self.both(obs, act, context))
 
 
 class ValueNetwork(nn.Module):

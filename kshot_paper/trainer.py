@@ -35,6 +35,7 @@ from kshot_paper.networks import (
     ContextEncoder,
     QNetwork,
     SquashedGaussianPolicy,
+    TwinQNetwork,
     ValueNetwork,
     soft_update,
 )
@@ -102,6 +103,9 @@ def validate_config(cfg: dict) -> None:
                            or not math.isfinite(te)):
         raise ConfigError(f"target_entropy={te!r} is not allowed; give a finite number "
                           "(entropy per action dimension on the [-1, 1] box) or None")
+    for key in ("twin_q", "first_order", "eval_deterministic", "bootstrap_across_episodes"):
+        if not isinstance(cfg[key], bool):
+            raise ConfigError(f"{key}={cfg[key]!r} is not allowed; it must be true or false")
     if not isinstance(cfg["env_kwargs"], dict):
         raise ConfigError(f"env_kwargs={cfg['env_kwargs']!r} is not allowed; give a dict")
 
@@ -161,7 +165,8 @@ class KShotTrainer:
                                       cfg["embed_dim"], cfg["encoder_forget_bias"])
         self.policy = SquashedGaussianPolicy(self.obs_dim, ctx_dim, self.act_dim, low, high,
                                              hidden)
-        self.q_net = QNetwork(self.obs_dim, self.act_dim, ctx_dim, hidden)
+        critic = TwinQNetwork if cfg["twin_q"] else QNetwork
+        self.q_net = critic(self.obs_dim, self.act_dim, ctx_dim, hidden)
         self.v_net = ValueNetwork(self.obs_dim, ctx_dim, hidden)
         self.v_target = ValueNetwork(self.obs_dim, ctx_dim, hidden)
         self.v_target.load_state_dict(self.v_net.state_dict())
@@ -328,11 +333,12 @@ class KShotTrainer:
         mask = batch["mask"]
         c_t, c_next = ctx_all[:, :-1], ctx_all[:, 1:]
         boot_obs, not_done = bootstrap_inputs(batch, cfg["bootstrap_across_episodes"])
-        q_pred = self.q_net(batch["obs"], batch["act"], c_t)
+        heads = (self.q_net.both(batch["obs"], batch["act"], c_t) if cfg["twin_q"]
+                 else (self.q_net(batch["obs"], batch["act"], c_t),))
         with torch.no_grad():
             v_next = self.v_target(boot_obs, c_next)
-        loss_q = objectives.q_loss(q_pred, cfg["reward_scale"] * batch["rew"], v_next,
-                                   cfg["gamma"], not_done, mask=mask)
+        loss_q = sum(objectives.q_loss(q_pred, cfg["reward_scale"] * batch["rew"], v_next,
+                                       cfg["gamma"], not_done, mask=mask) for q_pred in heads)
         c_det = c_t.detach()
         with torch.no_grad():
             eps = torch.randn(*batch["act"].shape, generator=self.rngs.torch)

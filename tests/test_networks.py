@@ -168,3 +168,18 @@ def test_soft_update_rejects_rates_outside_unit_interval():
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError):
             soft_update(net, net, bad)
+
+
+def test_twin_q_is_the_minimum_of_two_independent_heads():
+    from kshot_paper.networks import TwinQNetwork
+
+    torch.manual_seed(0)
+    q = TwinQNetwork(3, 2, 4, hidden=(8,))
+    obs, act, ctx = torch.randn(5, 3), torch.randn(5, 2), torch.randn(5, 4)
+    q1, q2 = q.both(obs, act, ctx)
+    assert not torch.allclose(q1, q2)  # two differently initialised critics
+    torch.testing.assert_close(q(obs, act, ctx), torch.minimum(q1, q2))
+    # the gradient of the minimum reaches, per sample, only the head that is lower
+    q(obs, act, ctx).sum().backward()
+    assert q.q1.body[-1].bias.grad.item() == float((q1 <= q2).sum())
+    assert q.q2.body[-1].bias.grad.item() == float((q2 < q1).sum())

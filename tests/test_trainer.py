@@ -47,6 +47,7 @@ def test_each_benchmark_runs_at_smoke_with_the_k_shot_budget(bench):
     ((), {"adaptation": "none"}),
     ((), {"outer_estimator": "reinforce"}),
     ((), {"first_order": True}),
+    ((), {"twin_q": True}),
     (("oracle",), {}),
     (("random",), {}),
 ])
@@ -248,3 +249,30 @@ def test_replay_meta_update_masks_when_a_sequence_ended_early():
     assert tr._trial_length(short) is None
     moved = {**batch, "is_test": torch.roll(batch["is_test"], 1, dims=1)}
     assert tr._trial_length(moved) is None
+
+
+def test_twin_q_critic_loss_is_eq9_for_each_head_and_trains_both():
+    from kshot_paper import objectives
+    from kshot_paper.replay import bootstrap_inputs
+
+    tr = KShotTrainer(_smoke_cfg(twin_q=True))
+    tr.iterate()
+    batch, ctx_all = tr.replay_batch()
+    c_t, c_next = ctx_all[:, :-1].detach(), ctx_all[:, 1:].detach()
+    boot, not_done = bootstrap_inputs(batch, tr.cfg["bootstrap_across_episodes"])
+    with torch.no_grad():
+        v_next = tr.v_target(boot, c_next)
+        expected = sum(float(objectives.q_loss(q, tr.cfg["reward_scale"] * batch["rew"], v_next,
+                                               tr.cfg["gamma"], not_done, mask=batch["mask"]))
+                       for q in tr.q_net.both(batch["obs"], batch["act"], c_t))
+    before = copy.deepcopy(tr.q_net.state_dict())
+    out = tr.critic_update(batch, ctx_all)
+    assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
+    for head in ("q1", "q2"):
+        key = f"{head}.body.0.weight"
+        assert not torch.equal(tr.q_net.state_dict()[key], before[key])
+
+
+def test_flags_must_be_booleans():
+    with pytest.raises(ConfigError, match="twin_q='yes'"):
+        KShotTrainer({**_smoke_cfg(), "twin_q": "yes"})
