@@ -68,6 +68,11 @@ TUNED: dict[str, dict] = {
         # the explore-then-exploit behaviour within it.
         "replay_meta_updates": 8,
         "policy_lr": 1e-3, "critic_lr": 1e-3, "encoder_lr": 1e-3,
+        # With one Q the method's evaluations swung between 0.2 and 2.4 and collapsed when the
+        # critic's estimate of J^K-shot climbed while the returns fell (records/probes/nav2d);
+        # two critics and their minimum kept all three seeds rising (final 1.85, 2.05, 0.62
+        # against 1.51, 0.44, 0.53 with one Q; mean of the last five evaluations 1.81 vs 0.92).
+        "twin_q": True,
     },
 }
 
