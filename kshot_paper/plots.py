@@ -36,8 +36,9 @@ def save(fig, name: str, figures_dir: str | Path = "figures") -> list[Path]:
 
 
 def learning_curves(records: list[Record], ax, metric: str = "test/return"):
-    """Mean over seeds with a ±1 std band (seaborn), one line per method."""
-    df = curves(records, metric)
+    """Mean over seeds with a ±1 std band (seaborn), one line per method; the k-th evaluations
+    of a method's seeds are drawn at their mean env steps (``curves(align=True)``)."""
+    df = curves(records, metric, align=True)
     if df.empty:
         ax.text(0.5, 0.5, "no records", ha="center", transform=ax.transAxes)
         return ax

@@ -88,11 +88,19 @@ def load_records(root: str | Path, status: str | None = "COMPLETED", **match) ->
     return out
 
 
-def curves(records: list[Record], name: str = "test/return") -> pd.DataFrame:
-    """Long frame for seaborn: env_steps, value, seed, method, benchmark, run_id."""
+def curves(records: list[Record], name: str = "test/return", align: bool = False) -> pd.DataFrame:
+    """Long frame for seaborn: env_steps, value, seed, method, benchmark, run_id, evaluation.
+
+    ``evaluation`` counts a run's logged values (0, 1, ...). With ``align`` the k-th
+    evaluations of one method's seeds share one x: the mean of their env_steps. That matters
+    on Ant, whose early terminations make every seed's step counts differ (unaligned, no two
+    seeds share an x and the mean ± std band cannot form); where the seeds' steps agree
+    (nav2d, HalfCheetah) it changes nothing.
+    """
     frames = []
     for rec in records:
         df = rec.metric(name).rename(columns={"step": "env_steps"})
+        df["evaluation"] = range(len(df))
         df["seed"] = rec.config.get("seed")
         df["method"] = rec.label
         df["benchmark"] = rec.config.get("benchmark")
@@ -100,8 +108,11 @@ def curves(records: list[Record], name: str = "test/return") -> pd.DataFrame:
         frames.append(df)
     if not frames:
         return pd.DataFrame(columns=["env_steps", "value", "seed", "method", "benchmark",
-                                     "run_id"])
-    return pd.concat(frames, ignore_index=True)
+                                     "run_id", "evaluation"])
+    df = pd.concat(frames, ignore_index=True)
+    if align:
+        df["env_steps"] = df.groupby(["method", "evaluation"]).env_steps.transform("mean")
+    return df
 
 
 def final_table(records: list[Record]) -> pd.DataFrame:

@@ -1,5 +1,7 @@
 """Sacred records read back for the figures, and the exploration measures of Fig. 3."""
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -104,3 +106,17 @@ def test_search_summary_finds_the_trial_of_discovery_and_revisits():
     assert s["revisits_before_goal"] == 0.5
     assert s["found_and_test_in_goal"] == 1 / 3 and s["tasks"] == 3
     assert set(analysis.search_table([]).columns) >= {"found", "found_and_test_in_goal"}
+
+
+def test_aligned_curves_put_each_evaluation_of_a_method_at_its_seeds_mean_steps():
+    def rec(seed, steps, method="kshot"):
+        m = pd.DataFrame({"name": "test/return", "step": steps, "value": [1.0] * len(steps)})
+        return records.Record(path=Path(f"/x/{seed}{method}"), info={}, status="COMPLETED",
+                              config={"seed": seed, "method": method, "adaptation": "none",
+                                      "benchmark": "ant_dir"}, metrics=m, trajectories=None)
+
+    runs = [rec(1, [100, 250]), rec(2, [140, 350]), rec(1, [10, 20], method="random")]
+    raw, aligned = records.curves(runs), records.curves(runs, align=True)
+    assert list(raw.env_steps) == [100, 250, 140, 350, 10, 20]
+    assert list(aligned.env_steps) == [120, 300, 120, 300, 10, 20]  # methods stay apart
+    assert list(aligned.evaluation) == [0, 1, 0, 1, 0, 1]
