@@ -377,12 +377,7 @@ def _batched_adaptation_objectives(
         action = policy.action_bias + policy.action_scale * torch.tanh(pre_tanh)
         q = _critic_values(q_net, obs, action, context)
         values = log_prob * (q - alpha_temp * log_prob).detach()  # the ⊥ of eq. (12)
-    if mask is None:
-        return values.mean(1)
-    if mask.shape != values.shape:
-        raise ValueError(f"mask shape {tuple(mask.shape)} != values shape {tuple(values.shape)}")
-    mask = mask.to(values.dtype)
-    return (values * mask).sum(1) / mask.sum(1).clamp_min(1.0)
+    return _per_task_means(values, mask)
 
 
 # --------------------------------------------------------------------------- N policies at once
@@ -471,15 +466,19 @@ def batched_policy_log_prob(
 # --------------------------------------------------------------------------- outer objectives
 
 
-def _per_task_mean(values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    """Mean over time within each task, then over tasks: E_T E_t. ``values`` ``[N, T]``."""
+def _per_task_means(values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """``[N]``: the mean over each task's valid steps (a task with none counts as 0)."""
     if mask is None:
-        return values.mean()
+        return values.mean(1)
     if mask.shape != values.shape:
         raise ValueError(f"mask shape {tuple(mask.shape)} != {tuple(values.shape)}")
     mask = mask.to(values.dtype)
-    per_task = (values * mask).sum(1) / mask.sum(1).clamp_min(1.0)
-    return per_task.mean()
+    return (values * mask).sum(1) / mask.sum(1).clamp_min(1.0)
+
+
+def _per_task_mean(values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean over time within each task, then over tasks: E_T E_t. ``values`` ``[N, T]``."""
+    return values.mean() if mask is None else _per_task_means(values, mask).mean()
 
 
 def critic_meta_objective(

@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from kshot_paper.envs.nav2d import CORNERS, in_rewarded_region
+
 ZERO_AREA_L1 = 0.5
 
 
@@ -59,18 +61,17 @@ def exploration_summary(trajectories: list[dict]) -> dict[str, float]:
 def entered_quadrants(episode_xy: np.ndarray) -> list[int]:
     """Quadrants whose rewarded region the episode enters, in order of first entry.
 
-    A point counts once it is outside the zero area (‖x‖₁ ≥ 0.5); a point on an axis belongs to
-    both quadrants it separates (as in the reward), the one listed first being ``quadrant``'s.
+    The region is the reward's own (``envs.nav2d.in_rewarded_region``: outside the zero area,
+    and a point on an axis is in both quadrants it separates); of two quadrants entered at the
+    same point, ``quadrant``'s is listed first.
     """
+    xy = np.asarray(episode_xy, dtype=float)[:, :2]
+    inside = in_rewarded_region(xy[:, None, :], np.asarray(CORNERS))  # [T, 4], CORNERS = I..IV
     order: list[int] = []
-    for x, y in np.asarray(episode_xy, dtype=float)[:, :2]:
-        if abs(x) + abs(y) < ZERO_AREA_L1:
-            continue
-        here = [quadrant((x, y))]
-        if x == 0.0:
-            here.append(quadrant((-1.0, y)) if here[0] in (0, 3) else quadrant((1.0, y)))
-        if y == 0.0:
-            here.append(quadrant((x, -1.0)) if here[0] in (0, 1) else quadrant((x, 1.0)))
+    for p, row in zip(xy, inside, strict=True):
+        first = quadrant(p)
+        here = [first] if row[first] else []
+        here += [q for q in np.flatnonzero(row).tolist() if q != first]
         order.extend(q for q in here if q not in order)
     return order
 

@@ -281,6 +281,10 @@ class QNetwork(nn.Module):
     def forward(self, obs, act, context) -> torch.Tensor:
         return self.body(torch.cat([obs, act, context], dim=-1)).squeeze(-1)
 
+    def heads(self, obs, act, context) -> tuple[torch.Tensor, ...]:
+        """The critics L^Q (eq. 9) trains: this one."""
+        return (self(obs, act, context),)
+
 
 class TwinQNetwork(nn.Module):
     """Two critics Q_ψ1, Q_ψ2 whose minimum is the Q used everywhere (SAC's clipped double Q).
@@ -288,7 +292,7 @@ class TwinQNetwork(nn.Module):
     An addition to the paper's single Q_ψ (the SAC paper it builds on trains two): every use of
     Q as a value (the V target of eq. (10), the adaptation step (17), the meta-objective) sees
     ``forward`` = min(Q_ψ1, Q_ψ2), which counters the overestimation a policy climbing one
-    critic's errors produces; L^Q (eq. 9) trains each head on the same target (``both``).
+    critic's errors produces; L^Q (eq. 9) trains each head on the same target (``heads``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256)):
@@ -296,11 +300,12 @@ class TwinQNetwork(nn.Module):
         self.q1 = QNetwork(obs_dim, act_dim, context_dim, hidden)
         self.q2 = QNetwork(obs_dim, act_dim, context_dim, hidden)
 
-    def both(self, obs, act, context) -> tuple[torch.Tensor, torch.Tensor]:
+    def heads(self, obs, act, context) -> tuple[torch.Tensor, torch.Tensor]:
+        """The critics L^Q (eq. 9) trains: Q_ψ1 and Q_ψ2."""
         return self.q1(obs, act, context), self.q2(obs, act, context)
 
     def forward(self, obs, act, context) -> torch.Tensor:
-        return torch.minimum(*self.both(obs, act, context))
+        return torch.minimum(*self.heads(obs, act, context))
 
 
 class ValueNetwork(nn.Module):

@@ -333,12 +333,11 @@ class KShotTrainer:
         mask = batch["mask"]
         c_t, c_next = ctx_all[:, :-1], ctx_all[:, 1:]
         boot_obs, not_done = bootstrap_inputs(batch, cfg["bootstrap_across_episodes"])
-        heads = (self.q_net.both(batch["obs"], batch["act"], c_t) if cfg["twin_q"]
-                 else (self.q_net(batch["obs"], batch["act"], c_t),))
         with torch.no_grad():
             v_next = self.v_target(boot_obs, c_next)
         loss_q = sum(objectives.q_loss(q_pred, cfg["reward_scale"] * batch["rew"], v_next,
-                                       cfg["gamma"], not_done, mask=mask) for q_pred in heads)
+                                       cfg["gamma"], not_done, mask=mask)
+                     for q_pred in self.q_net.heads(batch["obs"], batch["act"], c_t))
         c_det = c_t.detach()
         with torch.no_grad():
             eps = torch.randn(*batch["act"].shape, generator=self.rngs.torch)

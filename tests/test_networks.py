@@ -176,7 +176,7 @@ def test_twin_q_is_the_minimum_of_two_independent_heads():
     torch.manual_seed(0)
     q = TwinQNetwork(3, 2, 4, hidden=(8,))
     obs, act, ctx = torch.randn(5, 3), torch.randn(5, 2), torch.randn(5, 4)
-    q1, q2 = q.both(obs, act, ctx)
+    q1, q2 = q.heads(obs, act, ctx)
     assert not torch.allclose(q1, q2)  # two differently initialised critics
     torch.testing.assert_close(q(obs, act, ctx), torch.minimum(q1, q2))
     # the gradient of the minimum reaches, per sample, only the head that is lower

@@ -264,7 +264,7 @@ def test_twin_q_critic_loss_is_eq9_for_each_head_and_trains_both():
         v_next = tr.v_target(boot, c_next)
         expected = sum(float(objectives.q_loss(q, tr.cfg["reward_scale"] * batch["rew"], v_next,
                                                tr.cfg["gamma"], not_done, mask=batch["mask"]))
-                       for q in tr.q_net.both(batch["obs"], batch["act"], c_t))
+                       for q in tr.q_net.heads(batch["obs"], batch["act"], c_t))
     before = copy.deepcopy(tr.q_net.state_dict())
     out = tr.critic_update(batch, ctx_all)
     assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
