@@ -110,6 +110,9 @@ def default_config():
     replay_capacity = 2000  # task sequences kept in D
     explore_weight = 1.0  # weight of J^SAC(θ) on the trial states (trains the exploring policy)
     bootstrap_across_episodes = True  # a task's episodes form one MDP for the critic (RL²-like)
+    finite_horizon = _p.get("finite_horizon", False)  # the horizon's last step is terminal
+    sequence_clock = _p.get("sequence_clock", False)  # observe the fraction of the sequence left
+    target_encoder = _p.get("target_encoder", False)  # V̂'s bootstrap contexts from a slow φ copy
     twin_q = _p.get("twin_q", False)  # two critics, their minimum as Q (SAC's clipped double Q)
     max_grad_norm = 10.0  # gradient-norm clip for every update (0 disables)
     hidden = _p.get("hidden", (256, 256))  # hidden widths of π, Q and V

@@ -102,7 +102,7 @@ class SequenceReplay:
 
 
 def bootstrap_inputs(
-    batch: dict[str, torch.Tensor], across_episodes: bool
+    batch: dict[str, torch.Tensor], across_episodes: bool, finite_horizon: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The state to bootstrap V̂ from, and the not-done flag, for every stored transition.
 
@@ -112,6 +112,11 @@ def bootstrap_inputs(
     later earns on the same task — the signal that makes exploring worth it. Without it an
     episode end is a truncation and bootstraps from its own final state. Only a termination
     (Ant's unhealthy state) that is not followed by another episode cuts the bootstrap.
+
+    ``finite_horizon`` makes the horizon part of the MDP: its last step (the sequence's last
+    with ``across_episodes``, each episode's last without) is terminal, as it is for an agent
+    whose observation carries the remaining time (nav2d's does). Otherwise that step is a
+    time-limit truncation and bootstraps from V̂ of a final state no update ever trains V on.
     """
     boot = batch["next_obs"].clone()
     not_done = (~batch["terminated"]).float()
@@ -123,4 +128,11 @@ def bootstrap_inputs(
         shifted = torch.roll(batch["obs"], shifts=-1, dims=1)
         boot = torch.where(cross.unsqueeze(-1), shifted, boot)
         not_done = torch.where(cross, torch.ones_like(not_done), not_done)
+    if finite_horizon:
+        if across_episodes:
+            pos = torch.arange(boot.shape[1])[None]
+            last = pos == (batch["lengths"][:, None] - 1)
+        else:
+            last = batch["episode_end"]
+        not_done = torch.where(last, torch.zeros_like(not_done), not_done)
     return boot, not_done

@@ -133,17 +133,23 @@ def run_phase(
     tasks: Sequence[dict] | None,
     noise: Callable[[int], torch.Tensor],
     keep_infos: bool = False,
+    clock: tuple[int, int] | None = None,
 ) -> tuple[Phase, object, torch.Tensor]:
     """Run ``episodes`` episodes of ``horizon`` steps on every env, in lockstep.
 
     ``reset_seeds`` is ``[episodes, N]``: every reset is seeded, so a rollout is a function of
     the seeds, the ε noise and the networks. ``tasks`` (one per env) is set at the first reset;
     ``None`` keeps each env's current task. ``noise(n)`` draws the ``[n, A]`` ε of one step.
+    ``clock = (done, total)`` appends one feature to every observation: the fraction of the
+    task's sequence of ``total`` steps still to come, ``(total − done − j) / total`` at slot j of
+    this phase (``done`` steps came before it). It tells every network which episode of the
+    sequence a state belongs to, which the environment's own observation does not.
     Returns the phase, the context source's final state and the final context.
     """
     n = len(envs)
     t_total = episodes * horizon
-    obs_dim = envs[0].observation_space.shape[0]
+    env_dim = envs[0].observation_space.shape[0]
+    obs_dim = env_dim + (clock is not None)
     act_dim = envs[0].action_space.shape[0]
     # Time-major buffers, so that step j reads and writes contiguous [N, ·] rows in place
     # (``obs[j]`` is what the networks see, with no copy); the numpy arrays share their memory
@@ -167,7 +173,10 @@ def run_phase(
             j0 = e * horizon
             for i, env in enumerate(envs):
                 opts = {"task": tasks[i]} if (tasks is not None and e == 0) else None
-                obs_np[j0, i], _ = env.reset(seed=int(reset_seeds[e, i]), options=opts)
+                obs_np[j0, i, :env_dim], _ = env.reset(seed=int(reset_seeds[e, i]),
+                                                       options=opts)
+            if clock is not None:
+                obs_np[j0, :, env_dim] = (clock[1] - clock[0] - j0) / clock[1]
             active_np[:] = True
             stepping = list(range(n))  # the active tasks' indices
             for t in range(horizon):
@@ -178,9 +187,11 @@ def run_phase(
                 if len(stepping) < n:  # a frozen task keeps its state: s' = s
                     next_np[j] = obs_np[j]
                 ended = False
+                if clock is not None:
+                    next_np[j, :, env_dim] = (clock[1] - clock[0] - j - 1) / clock[1]
                 for i in stepping:
                     o2, r, term, _, info = envs[i].step(action_np[i])
-                    next_np[j, i], rew_np[j, i] = o2, r
+                    next_np[j, i, :env_dim], rew_np[j, i] = o2, r
                     if term:
                         term_np[j, i] = ended = True
                     if keep_infos:

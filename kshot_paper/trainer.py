@@ -20,6 +20,7 @@ N·(K + 1)·H.
 
 from __future__ import annotations
 
+import copy
 import math
 import random as pyrandom
 from collections.abc import Callable
@@ -103,7 +104,8 @@ def validate_config(cfg: dict) -> None:
                            or not math.isfinite(te)):
         raise ConfigError(f"target_entropy={te!r} is not allowed; give a finite number "
                           "(entropy per action dimension on the [-1, 1] box) or None")
-    for key in ("twin_q", "first_order", "eval_deterministic", "bootstrap_across_episodes"):
+    for key in ("twin_q", "first_order", "eval_deterministic", "bootstrap_across_episodes",
+                "finite_horizon", "sequence_clock", "target_encoder"):
         if not isinstance(cfg[key], bool):
             raise ConfigError(f"{key}={cfg[key]!r} is not allowed; it must be true or false")
     if not isinstance(cfg["env_kwargs"], dict):
@@ -153,7 +155,7 @@ class KShotTrainer:
         self.envs = [self._make_env() for _ in range(cfg["n_tasks"])]
         self.eval_envs = [self._make_env() for _ in range(cfg["n_eval_tasks"])]
         env = self.envs[0]
-        self.obs_dim = env.observation_space.shape[0]
+        self.obs_dim = env.observation_space.shape[0] + cfg["sequence_clock"]
         self.act_dim = env.action_space.shape[0]
         self.task_dim = env.unwrapped.task_feature_dim
         self.oracle = cfg["method"] == "oracle"
@@ -163,6 +165,10 @@ class KShotTrainer:
         self.action_low, self.action_high = low, high
         self.encoder = ContextEncoder(self.obs_dim, self.act_dim, cfg["context_dim"],
                                       cfg["embed_dim"], cfg["encoder_forget_bias"])
+        # a slowly following copy of φ for the contexts of the bootstrap target (``target_encoder``)
+        self.encoder_target = None
+        if cfg["target_encoder"] and not self.oracle:
+            self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
         self.policy = SquashedGaussianPolicy(self.obs_dim, ctx_dim, self.act_dim, low, high,
                                              hidden)
         critic = TwinQNetwork if cfg["twin_q"] else QNetwork
@@ -255,7 +261,7 @@ class KShotTrainer:
         phase, state, context = run_phase(
             envs, self._actor(deterministic=deterministic), source, state, context,
             self.cfg["trials"], self.cfg["horizon"], self._seeds(self.cfg["trials"], len(envs)),
-            tasks, self._noise)
+            tasks, self._noise, clock=self._clock(0))
         return phase, (source, state, context)
 
     def adapt(self, trial: Phase, create_graph: bool | None = None) -> dict[str, torch.Tensor]:
@@ -279,8 +285,16 @@ class KShotTrainer:
         seeds = self._seeds(1, len(envs)) if seeds is None else seeds
         detached = {k: v.detach() for k, v in params.items()}
         phase, _, _ = run_phase(envs, self._actor(detached, deterministic), source, state,
-                                context, 1, self.cfg["horizon"], seeds, None, self._noise)
+                                context, 1, self.cfg["horizon"], seeds, None, self._noise,
+                                clock=self._clock(self.cfg["trials"]))
         return phase
+
+    def _clock(self, episodes_done: int) -> tuple[int, int] | None:
+        """``sequence_clock``: steps of the task's sequence before this phase, and in all."""
+        if not self.cfg["sequence_clock"]:
+            return None
+        h = self.cfg["horizon"]
+        return episodes_done * h, (self.cfg["trials"] + 1) * h
 
     def meta_update(self, params, trial: Phase, test: Phase) -> dict[str, float]:
         """Lines 8 and 12: ∇_θ J^{K-shot}(θ) through θ' (eq. 5), then θ ← θ + β·(task mean)."""
@@ -314,6 +328,53 @@ class KShotTrainer:
         return {"loss/meta": -float(j_meta.detach()), "loss/explore": -float(j_explore.detach()),
                 "adapt/step_norm": float(step.detach().sqrt().mean()), **temperature}
 
+    @torch.no_grad()
+    def critic_check(self, params, trial: Phase, test: Phase) -> dict[str, float]:
+        """How far Q_ψ is from what the acting policies earned on this iteration's sequences.
+
+        For every step of the trial ⊕ test sequence, the Monte-Carlo soft return
+        G_t = s·r_t + Σ_{k≥1} γ^k (s·r_{t+k} − α log π(a_{t+k}|·)) (the target eq. (9) estimates,
+        with π = μ_θ in the trials and θ'_i in the test; s the reward scale) against
+        Q_ψ(s_t, a_t|c_t) of the action taken. Reported as means over trial and test states:
+        ``critic/q_trial`` vs ``critic/return_trial``, ``critic/q_test`` vs ``critic/return_test``.
+        Across-episode bootstrapping decides where the return stops: at the sequence's end, or
+        (without it) at each episode's end, where the critic bootstraps instead, so the trial
+        comparison is only made with it. A diagnostic, not used by any update.
+        """
+        cfg = self.cfg
+        seq_obs = torch.cat([trial.obs, test.obs], 1)
+        seq_act = torch.cat([trial.act, test.act], 1)
+        seq_ctx = torch.cat([trial.context, test.context], 1)
+        valid = torch.cat([trial.valid, test.valid], 1)
+        term = torch.cat([trial.terminated, test.terminated], 1)
+        q = self.q_net(seq_obs, seq_act, seq_ctx)
+        lp_trial = self.policy(trial.obs, trial.context, trial.eps)[1]
+        detached = {k: v.detach() for k, v in params.items()}
+        lp_test = adapt_eqs.batched_policy(self.policy, detached, test.obs, test.context,
+                                           test.eps)[1]
+        lp = torch.cat([lp_trial, lp_test], 1)
+        r = cfg["reward_scale"] * torch.cat([trial.rew, test.rew], 1)
+        soft = torch.where(valid, r - self.alpha * lp, torch.zeros_like(r))
+        stop = term.clone()  # no bootstrap past a termination
+        if not cfg["bootstrap_across_episodes"]:
+            stop[:, self.cfg["horizon"] - 1::self.cfg["horizon"]] = True
+        w = torch.zeros_like(r)
+        running = torch.zeros(r.shape[0])
+        for t in range(r.shape[1] - 1, -1, -1):
+            running = soft[:, t] + cfg["gamma"] * running * (~stop[:, t]).float()
+            w[:, t] = running
+        g = w + self.alpha * lp * valid  # the step's own entropy term is not in Q
+        cut = trial.obs.shape[1]
+        out = {}
+        parts = {"test": slice(cut, None)}
+        if cfg["bootstrap_across_episodes"]:
+            parts["trial"] = slice(None, cut)
+        for name, sl in parts.items():
+            m = valid[:, sl]
+            out[f"critic/q_{name}"] = float(q[:, sl][m].mean())
+            out[f"critic/return_{name}"] = float(g[:, sl][m].mean())
+        return out
+
     def replay_batch(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Line 9: whole task sequences from D, contexts recomputed by the current encoder.
 
@@ -332,8 +393,12 @@ class KShotTrainer:
         cfg = self.cfg
         mask = batch["mask"]
         c_t, c_next = ctx_all[:, :-1], ctx_all[:, 1:]
-        boot_obs, not_done = bootstrap_inputs(batch, cfg["bootstrap_across_episodes"])
+        boot_obs, not_done = bootstrap_inputs(batch, cfg["bootstrap_across_episodes"],
+                                              cfg["finite_horizon"])
         with torch.no_grad():
+            if self.encoder_target is not None:  # the target's context from the target φ'
+                c_next = self.encoder_target.sequence(batch["obs"], batch["act"], batch["rew"],
+                                                      batch["next_obs"], batch["lengths"])[:, 1:]
             v_next = self.v_target(boot_obs, c_next)
         loss_q = sum(objectives.q_loss(q_pred, cfg["reward_scale"] * batch["rew"], v_next,
                                        cfg["gamma"], not_done, mask=mask)
@@ -354,6 +419,8 @@ class KShotTrainer:
         self.critic_opt.step()
         self.encoder_opt.step()
         soft_update(self.v_target, self.v_net, cfg["delta"])
+        if self.encoder_target is not None:
+            soft_update(self.encoder_target, self.encoder, cfg["delta"])
         return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
 
     def replay_meta_update(self, batch, ctx_all, split: bool = True) -> dict[str, float]:
@@ -436,6 +503,7 @@ class KShotTrainer:
         for k, r in enumerate(trial.episode_returns().mean(0).tolist(), start=1):
             metrics[f"train/trial_return_{k}"] = r
         if cfg["method"] != "random":
+            metrics.update(self.critic_check(params, trial, test))
             metrics.update(self.meta_update(params, trial, test))
             losses: dict[str, list[float]] = {}
             for u in range(cfg["critic_updates"]):
@@ -485,6 +553,8 @@ class KShotTrainer:
             "encoder_opt": self.encoder_opt.state_dict(),
             "log_alpha": self.log_alpha.detach().clone(), "alpha_opt": self.alpha_opt.state_dict(),
             "replay": self.replay.state_dict(), "rngs": self.rngs.state_dict(),
+            **({"encoder_target": self.encoder_target.state_dict()}
+               if self.encoder_target is not None else {}),
         }
 
     def load_state_dict(self, s: dict) -> None:
@@ -492,6 +562,8 @@ class KShotTrainer:
         for name in ("encoder", "policy", "q_net", "v_net", "v_target", "policy_opt",
                      "critic_opt", "encoder_opt", "replay", "rngs"):
             getattr(self, name).load_state_dict(s[name])
+        if self.encoder_target is not None:
+            self.encoder_target.load_state_dict(s["encoder_target"])
         with torch.no_grad():
             self.log_alpha.copy_(s["log_alpha"])
         self.alpha_opt.load_state_dict(s["alpha_opt"])

@@ -9,7 +9,7 @@ from kshot_paper.replay import SequenceReplay, bootstrap_inputs, concat_phases
 from kshot_paper.sampler import EncoderContext, Phase, run_phase
 
 
-def _phase(envs, encoder, episodes=2, horizon=5, seed=0):
+def _phase(envs, encoder, episodes=2, horizon=5, seed=0, clock=None):
     g = torch.Generator().manual_seed(seed)
     src = EncoderContext(encoder)
     ctx, state = src.initial(len(envs))
@@ -20,7 +20,7 @@ def _phase(envs, encoder, episodes=2, horizon=5, seed=0):
 
     seeds = np.arange(episodes * len(envs)).reshape(episodes, len(envs))
     return run_phase(envs, act, src, state, ctx, episodes, horizon, seeds, None,
-                     lambda n: torch.randn(n, 1, generator=g))
+                     lambda n: torch.randn(n, 1, generator=g), clock=clock)
 
 
 def test_sampler_contexts_equal_the_sequence_encoding_of_the_compacted_replay():
@@ -41,6 +41,25 @@ def test_sampler_contexts_equal_the_sequence_encoding_of_the_compacted_replay():
     for i in range(3):
         acted = phase.context[i][phase.valid[i]]
         torch.testing.assert_close(ctx[i, : lengths[i]], acted, atol=1e-6, rtol=1e-5)
+
+
+def test_sequence_clock_appends_the_fraction_of_the_sequence_left():
+    """The clock counts down over the whole task sequence (here 2 earlier steps of 12), the
+    environment's part of the observation is what it was without the clock, and s' carries the
+    clock of the next slot, also across an episode's end."""
+    torch.manual_seed(0)
+    envs = [LineEnv(), LineEnv()]
+    plain, _, _ = _phase(envs, ContextEncoder(2, 1, context_dim=3, embed_dim=3))
+    torch.manual_seed(0)
+    timed, _, _ = _phase(envs, ContextEncoder(3, 1, context_dim=3, embed_dim=3),
+                         clock=(2, 12))
+    assert timed.obs.shape[-1] == plain.obs.shape[-1] + 1
+    torch.testing.assert_close(timed.obs[..., :-1], plain.obs)
+    torch.testing.assert_close(timed.next_obs[..., :-1], plain.next_obs)
+    expected = (12 - 2 - torch.arange(10.0)) / 12
+    for i in range(2):
+        torch.testing.assert_close(timed.obs[i, :, -1], expected)
+        torch.testing.assert_close(timed.next_obs[i, :, -1], expected - 1 / 12)
 
 
 def test_compaction_keeps_valid_transitions_in_order_and_zero_pads():
@@ -80,6 +99,23 @@ def test_bootstrap_across_episodes_uses_the_next_episodes_first_state():
     boot, not_done = bootstrap_inputs(batch, across_episodes=False)
     assert boot[0, :, 0].tolist() == [0.5, 1.5, 2.5, 3.5, 4.5, 5.5]
     assert not_done[0].tolist() == [1, 1, 0, 1, 1, 1]
+
+
+def test_finite_horizon_ends_the_mdp_at_its_last_step_only():
+    """With the remaining time in the observation the horizon is part of the task: the MDP's
+    last step (the sequence's with across-episode bootstrapping, each episode's without) is
+    terminal; a termination elsewhere still is, and padding after the length is not touched."""
+    obs = torch.arange(7.0).view(1, 7, 1)
+    batch = {"obs": obs, "next_obs": obs + 0.5,
+             "terminated": torch.tensor([[False, True, False, False, False, False, False]]),
+             "episode_end": torch.tensor([[False, True, False, True, False, True, False]]),
+             "lengths": torch.tensor([6])}
+    _, not_done = bootstrap_inputs(batch, across_episodes=True, finite_horizon=True)
+    assert not_done[0].tolist() == [1, 1, 1, 1, 1, 0, 1]
+    _, not_done = bootstrap_inputs(batch, across_episodes=False, finite_horizon=True)
+    assert not_done[0].tolist() == [1, 0, 1, 0, 1, 0, 1]
+    _, truncated = bootstrap_inputs(batch, across_episodes=True)
+    assert truncated[0, 5] == 1  # the default: a time-limit truncation, bootstrapped
 
 
 def test_replay_ring_buffer_overwrites_oldest_and_round_trips_state():

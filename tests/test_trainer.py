@@ -276,3 +276,91 @@ def test_twin_q_critic_loss_is_eq9_for_each_head_and_trains_both():
 def test_flags_must_be_booleans():
     with pytest.raises(ConfigError, match="twin_q='yes'"):
         KShotTrainer({**_smoke_cfg(), "twin_q": "yes"})
+
+
+def test_finite_horizon_is_a_boolean_and_reaches_the_critic_target():
+    with pytest.raises(ConfigError, match="finite_horizon=1"):
+        KShotTrainer({**_smoke_cfg(), "finite_horizon": 1})
+    losses = {}
+    for flag in (False, True):
+        tr = KShotTrainer(_smoke_cfg(finite_horizon=flag))
+        tr.iterate()
+        batch, ctx_all = tr.replay_batch()
+        losses[flag] = tr.critic_update(batch, ctx_all)["loss/q"]
+    assert losses[True] != losses[False]  # same seed, same data: only the last target moved
+
+
+@pytest.mark.parametrize("across", [True, False])
+def test_critic_check_returns_are_the_discounted_returns_actually_earned(across):
+    """With α = 0 the soft return is the plain discounted return: within the test episode
+    (the sequence's last) it is Phase.returns_to_go(γ); over a trial state it runs on through
+    the later episodes of the task when the critic bootstraps across episodes."""
+    cfg = _smoke_cfg(alpha_temp=0.0, reward_scale=3.0, bootstrap_across_episodes=across)
+    tr = KShotTrainer(cfg)
+    tasks = tr.sample_tasks(cfg["n_tasks"])
+    trial, carry = tr.sample_trials(tr.envs, tasks)
+    params = tr.adapt(trial)
+    test = tr.run_adapted(tr.envs, params, carry)
+    out = tr.critic_check(params, trial, test)
+    gamma, scale = cfg["gamma"], cfg["reward_scale"]
+    expected_test = scale * test.returns_to_go(gamma)
+    assert out["critic/return_test"] == pytest.approx(float(expected_test.mean()), rel=1e-5)
+    with torch.no_grad():
+        q = tr.q_net(test.obs, test.act, test.context)
+    assert out["critic/q_test"] == pytest.approx(float(q.mean()), rel=1e-5)
+    if not across:
+        assert "critic/return_trial" not in out
+        return
+    rew = scale * torch.cat([trial.rew, test.rew], 1).double()
+    length = rew.shape[1]
+    powers = gamma ** torch.arange(length, dtype=torch.float64)
+    by_hand = torch.stack([(rew[:, t:] * powers[: length - t]).sum(1)
+                           for t in range(trial.obs.shape[1])], 1)
+    assert out["critic/return_trial"] == pytest.approx(float(by_hand.mean()), rel=1e-5)
+    assert abs(out["critic/return_trial"] - out["critic/return_test"]) > 1e-6
+
+
+def test_sequence_clock_runs_down_over_trials_and_test_and_reaches_every_network():
+    cfg = _smoke_cfg(sequence_clock=True)
+    tr = KShotTrainer(cfg)
+    assert tr.policy.obs_dim == tr.envs[0].observation_space.shape[0] + 1
+    tr.iterate()
+    length = (cfg["trials"] + 1) * cfg["horizon"]
+    clock = torch.from_numpy(tr.replay.obs[: cfg["n_tasks"], :length, -1])
+    expected = (length - torch.arange(float(length))) / length
+    for row in clock:
+        torch.testing.assert_close(row, expected)
+
+
+def test_target_encoder_gives_the_bootstrap_contexts_and_follows_by_delta():
+    """With ``target_encoder`` V̂(s'|c') takes c' from the slow copy φ' (not φ), which then
+    moves δ of the way to the updated φ; it is saved and restored with the run."""
+    from kshot_paper import objectives
+    from kshot_paper.replay import bootstrap_inputs
+
+    tr = KShotTrainer(_smoke_cfg(target_encoder=True, delta=0.25))
+    tr.iterate()
+    with torch.no_grad():  # make φ' differ from φ, so the test can tell which one was used
+        for p in tr.encoder_target.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    batch, ctx_all = tr.replay_batch()
+    boot, not_done = bootstrap_inputs(batch, True, tr.cfg["finite_horizon"])
+    with torch.no_grad():
+        c_target = tr.encoder_target.sequence(batch["obs"], batch["act"], batch["rew"],
+                                              batch["next_obs"], batch["lengths"])[:, 1:]
+        assert not torch.allclose(c_target, ctx_all[:, 1:])
+        v_next = tr.v_target(boot, c_target)
+        expected = sum(float(objectives.q_loss(
+            q, tr.cfg["reward_scale"] * batch["rew"], v_next, tr.cfg["gamma"], not_done,
+            mask=batch["mask"])) for q in tr.q_net.heads(batch["obs"], batch["act"],
+                                                         ctx_all[:, :-1]))
+    old_target = copy.deepcopy(tr.encoder_target.state_dict())
+    out = tr.critic_update(batch, ctx_all)
+    assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
+    new, online = tr.encoder_target.state_dict(), tr.encoder.state_dict()
+    for k in new:
+        torch.testing.assert_close(new[k], 0.75 * old_target[k] + 0.25 * online[k])
+    other = KShotTrainer(_smoke_cfg(target_encoder=True, delta=0.25))
+    other.load_state_dict(copy.deepcopy(tr.state_dict()))
+    for k, v in other.encoder_target.state_dict().items():
+        torch.testing.assert_close(v, new[k])
