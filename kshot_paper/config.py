@@ -61,8 +61,11 @@ TUNED: dict[str, dict] = {
         # worth ~25 against an entropy bonus of ~10 an episode at α = 0.1.
         "reward_scale": 10.0,
         # α = 0.05 or less collapsed every trial onto one quadrant (no data to learn that a
-        # failed quadrant should not be tried again); 0.2 kept the policy near random.
-        "alpha_temp": 0.1,
+        # failed quadrant should not be tried again). With one critic and no target encoder
+        # 0.2 kept the policy near random; with them (below) 0.1 left seed 3 searching only
+        # the right half (final 1.16) and 0.2 let all three seeds search all four quadrants
+        # (finals 2.27, 2.48, 2.52 against 2.39, 2.28, 1.16 at 0.1; records/probes/nav2d).
+        "alpha_temp": 0.2,
         # One meta-update per iteration (Algorithm 1 as printed) left θ nearly untrained in a
         # 10-minute budget; one off-policy meta-update per critic update, and 1e-3 rates, learn
         # the explore-then-exploit behaviour within it.
@@ -73,6 +76,12 @@ TUNED: dict[str, dict] = {
         # two critics and their minimum kept all three seeds rising (final 1.85, 2.05, 0.62
         # against 1.51, 0.44, 0.53 with one Q; mean of the last five evaluations 1.81 vs 0.92).
         "twin_q": True,
+        # critic_check (critic/q_* vs critic/return_*) showed each remaining collapse start
+        # when Q climbed 15-17 above the soft return the policy earned. Bootstrapping V̂ on
+        # contexts from a slowly following encoder stopped every such climb in the runs
+        # measured; the horizon as terminal and the sequence clock (which episode a state is
+        # in, which nav2d's own observation does not say) go with it in every measured run.
+        "target_encoder": True, "finite_horizon": True, "sequence_clock": True,
     },
 }
 
