@@ -255,11 +255,12 @@ def test_twin_q_critic_loss_is_eq9_for_each_head_and_trains_both():
     from kshot_paper import objectives
     from kshot_paper.replay import bootstrap_inputs
 
-    tr = KShotTrainer(_smoke_cfg(twin_q=True))
+    tr = KShotTrainer(_smoke_cfg(twin_q=True, target_encoder=False))
     tr.iterate()
     batch, ctx_all = tr.replay_batch()
     c_t, c_next = ctx_all[:, :-1].detach(), ctx_all[:, 1:].detach()
-    boot, not_done = bootstrap_inputs(batch, tr.cfg["bootstrap_across_episodes"])
+    boot, not_done = bootstrap_inputs(batch, tr.cfg["bootstrap_across_episodes"],
+                                      tr.cfg["finite_horizon"])
     with torch.no_grad():
         v_next = tr.v_target(boot, c_next)
         expected = sum(float(objectives.q_loss(q, tr.cfg["reward_scale"] * batch["rew"], v_next,
