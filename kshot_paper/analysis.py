@@ -84,9 +84,13 @@ def search_summary(trajectories: list[dict]) -> dict[str, float]:
     all trials) before the goal's region was first entered, over the tasks where it was found;
     ``revisits_before_goal``: fraction of those tasks where a trial entered an empty quadrant
     that an earlier trial had already entered (a search that forgets); ``found_and_test_in_goal``:
-    found, and the test episode ends in the goal's quadrant.
+    found, and the test episode ends in the goal's quadrant; ``systematic``: found with no
+    revisit before it, every trial after the one that found it enters the goal's region again,
+    and the test ends in the goal's quadrant — the trials head into quadrants not tried before
+    until the goal pays, then exploit it (this is how "the trials head into different
+    quadrants" reads for a policy that can probe several quadrants in one episode).
     """
-    found, first, empties, revisits, solved = [], [], [], [], []
+    found, first, empties, revisits, solved, systematic = [], [], [], [], [], []
     for t in trajectories:
         goal = quadrant(t["task"]["goal"])
         seen: set[int] = set()
@@ -103,6 +107,9 @@ def search_summary(trajectories: list[dict]) -> dict[str, float]:
         first.append(hit == 0)
         in_goal = quadrant(np.asarray(t["test"]["obs"])[-1]) == goal
         solved.append(hit is not None and in_goal)
+        kept = hit is not None and all(
+            goal in entered_quadrants(np.asarray(e["obs"])) for e in t["trials"][hit + 1:])
+        systematic.append(solved[-1] and kept and not revisit)
         if hit is not None:
             empties.append(len(seen))
             revisits.append(revisit)
@@ -110,7 +117,8 @@ def search_summary(trajectories: list[dict]) -> dict[str, float]:
     return {"found": sum(found) / n, "found_in_trial_1": sum(first) / n,
             "empty_before_goal": float(np.mean(empties)) if empties else float("nan"),
             "revisits_before_goal": float(np.mean(revisits)) if revisits else float("nan"),
-            "found_and_test_in_goal": sum(solved) / n, "tasks": len(trajectories)}
+            "found_and_test_in_goal": sum(solved) / n, "systematic": sum(systematic) / n,
+            "tasks": len(trajectories)}
 
 
 def exploration_table(records) -> pd.DataFrame:
@@ -123,7 +131,7 @@ def search_table(records) -> pd.DataFrame:
     """:func:`search_summary` per nav2d record, then the mean per method."""
     return _per_method(records, search_summary,
                        ["found", "found_in_trial_1", "empty_before_goal",
-                        "revisits_before_goal", "found_and_test_in_goal"])
+                        "revisits_before_goal", "found_and_test_in_goal", "systematic"])
 
 
 def _per_method(records, summary, columns: list[str]) -> pd.DataFrame:

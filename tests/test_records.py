@@ -105,7 +105,14 @@ def test_search_summary_finds_the_trial_of_discovery_and_revisits():
     assert s["empty_before_goal"] == 1.5  # 2 empty quadrants, then 1
     assert s["revisits_before_goal"] == 0.5
     assert s["found_and_test_in_goal"] == 1 / 3 and s["tasks"] == 3
-    assert set(analysis.search_table([]).columns) >= {"found", "found_and_test_in_goal"}
+    assert s["systematic"] == 1 / 3  # only `within`: `forgets` revisited, `never` never found
+    # found in trial 1 and the test goes there, but trial 2 wanders off: not systematic
+    wanders = {"task": {"goal": [2.0, 2.0]}, "trials": [ep((1, 1)), ep((-1, 1)), ep((1, 1))],
+               "test": ep((2, 2))}
+    s = analysis.search_summary([within, wanders])
+    assert s["found_and_test_in_goal"] == 1.0 and s["systematic"] == 0.5
+    assert set(analysis.search_table([]).columns) >= {"found", "found_and_test_in_goal",
+                                                      "systematic"}
 
 
 def test_aligned_curves_put_each_evaluation_of_a_method_at_its_seeds_mean_steps():
