@@ -5,6 +5,7 @@
 * :func:`fig3_nav2d_exploration` — Fig. 3: the K trial trajectories and the test trajectory on
   held-out tasks, the four goals (the task's highlighted), the zero-reward area, the quadrants.
 * :func:`fig4_benchmark` — one panel of Fig. 4 for a MuJoCo benchmark.
+* :func:`critic_check_figure` — not in the paper: Q against the return earned, per seed.
 """
 
 from __future__ import annotations
@@ -110,6 +111,37 @@ def fig4_benchmark(records: list[Record], benchmark: str):
     return fig
 
 
+def critic_check_figure(records: list[Record], window: int = 25, title: str | None = None):
+    """The critic check of each seed: Q of the actions taken on the test states
+    (``critic/q_test``) against the soft return they earned (``critic/return_test``), and the
+    test-phase return on the held-out tasks. A Q that climbs away from the return is the
+    critic being exploited. Curves are running means over ``window`` iterations."""
+    sns.set_theme(style="whitegrid")
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    colours = sns.color_palette("tab10")
+    for k, rec in enumerate(sorted(records, key=lambda r: r.config.get("seed", 0))):
+        q, ret = rec.metric("critic/q_test"), rec.metric("critic/return_test")
+        if q.empty:
+            continue
+        seed, c = rec.config.get("seed"), colours[k % len(colours)]
+        smooth = {"min_periods": 1, "window": window}
+        left.plot(q.step, q.value.rolling(**smooth).mean(), color=c, label=f"seed {seed}: Q")
+        left.plot(ret.step, ret.value.rolling(**smooth).mean(), color=c, ls="--",
+                  label=f"seed {seed}: soft return")
+        ev = rec.metric("test/return")
+        right.plot(ev.step, ev.value, color=c, marker="o", markersize=3, label=f"seed {seed}")
+    left.set_xlabel("environment steps")
+    left.set_ylabel("scaled reward units, mean over test states")
+    left.set_title("critic check: Q of the taken actions vs the return earned", fontsize=10)
+    left.legend(fontsize=7, ncol=2)
+    right.set_xlabel("environment steps")
+    right.set_ylabel("test-phase return (held-out tasks)")
+    right.set_title(title or (records[0].label if records else ""), fontsize=10)
+    right.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def _k(records):
     return records[0].config.get("trials") if records else "?"
 
@@ -126,8 +158,9 @@ def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
                  max_score: float | None = None) -> list[Path]:
     """Every figure of one benchmark from its records; returns the files written.
 
-    nav2d: Fig. 2 and one Fig. 3 per method in :data:`FIG3_METHODS` that has a record (drawn
-    from its lowest seed); MuJoCo: its Fig. 4 panel.
+    nav2d: Fig. 2, one Fig. 3 per method in :data:`FIG3_METHODS` that has a record (drawn
+    from its lowest seed), and the method's critic check where its records log one; MuJoCo:
+    its Fig. 4 panel.
     """
     written: list[Path] = []
     if not records:
@@ -145,6 +178,11 @@ def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
                 rec = min(mine, key=lambda r: r.config.get("seed", 0))
                 name = "fig3_nav2d_exploration" + ("" if suffix == "kshot" else f"_{suffix}")
                 written += save(fig3_nav2d_exploration(rec), name, figures_dir)
+        checked = [r for r in records if r.config.get("method") == "kshot"
+                   and r.config.get("adaptation") == "reparam" and not r.metric(
+                       "critic/q_test").empty]
+        if checked:
+            written += save(critic_check_figure(checked), "nav2d_critic_check", figures_dir)
     else:
         written += save(fig4_benchmark(records, benchmark), f"fig4_{benchmark}", figures_dir)
     plt.close("all")

@@ -12,7 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 EXPECTED_FIGURES = ["bias_analysis", "fig2_nav2d_learning_curve", "fig3_nav2d_exploration",
                     "fig3_nav2d_exploration_context_only", "fig3_nav2d_exploration_score",
-                    "fig4_cheetah_dir", "fig4_cheetah_vel", "fig4_ant_dir"]
+                    "fig4_cheetah_dir", "fig4_cheetah_vel", "fig4_ant_dir", "nav2d_critic_check",
+                    "nav2d_critic_check_collapses"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)

@@ -127,3 +127,25 @@ def test_aligned_curves_put_each_evaluation_of_a_method_at_its_seeds_mean_steps(
     assert list(raw.env_steps) == [100, 250, 140, 350, 10, 20]
     assert list(aligned.env_steps) == [120, 300, 120, 300, 10, 20]  # methods stay apart
     assert list(aligned.evaluation) == [0, 1, 0, 1, 0, 1]
+
+
+def test_critic_check_figure_draws_q_and_return_per_seed_that_logged_them():
+    from kshot_paper import plots
+
+    def rec(seed, with_check):
+        rows = [("test/return", 10 * k, 0.5 * k) for k in range(1, 4)]
+        if with_check:
+            rows += [(n, s, v) for s in range(0, 40, 4)
+                     for n, v in (("critic/q_test", 1.0 + s), ("critic/return_test", -2.0))]
+        m = pd.DataFrame(rows, columns=["name", "step", "value"])
+        return records.Record(path=Path(f"/x/{seed}"), info={}, status="COMPLETED",
+                              config={"seed": seed, "method": "kshot", "adaptation": "reparam",
+                                      "benchmark": "nav2d"}, metrics=m, trajectories=None)
+
+    fig = plots.critic_check_figure([rec(2, True), rec(1, False)], window=1)
+    left, right = fig.axes
+    assert len(left.lines) == 2 and len(right.lines) == 1  # seed 1 logged no critic check
+    q, ret = (line.get_ydata() for line in left.lines)
+    assert list(q) == [1.0 + s for s in range(0, 40, 4)] and set(ret) == {-2.0}
+    assert [t.get_text() for t in left.get_legend().get_texts()] == ["seed 2: Q",
+                                                                     "seed 2: soft return"]
