@@ -92,7 +92,9 @@ def fig3_nav2d_exploration(record: Record, n_tasks: int = 4):
         ax.set_ylim(-3, 3)
         ax.set_aspect("equal")
         ax.set_title(f"goal {goal.tolist()}", fontsize=9)
-        ax.legend(fontsize=6, loc="lower left")
+        # below the panel: inside it would hide the paths to a lower corner
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2,
+                  frameon=False)
     fig.suptitle(f"{record.label}: trial phase and test phase on held-out tasks "
                  f"(run {record.run_id})", fontsize=10)
     fig.tight_layout()
