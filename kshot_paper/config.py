@@ -64,10 +64,11 @@ TUNED: dict[str, dict] = {
         # failed quadrant should not be tried again). With one critic and no target encoder
         # 0.2 kept the policy near random; with them (below) 0.1 left seed 3 searching only
         # the right half (final 1.16) and 0.2 let all three seeds search all four quadrants
-        # (finals 2.27, 2.48, 2.52 against 2.39, 2.28, 1.16 at 0.1; records/probes/nav2d).
-        # With two critics but without the three options below, 0.2 also ends high (2.50,
+        # (records/probes/nav2d, with the horizon and clock options on: 2.27, 2.48, 2.52
+        # against 2.39, 2.28, 1.16 at 0.1).
+        # With two critics but without the target encoder below, 0.2 also ends high (2.50,
         # 2.27, 2.28), but Q climbs again and the evaluations drop with it (lowest of the
-        # last ten 0.71, 1.22, 1.54 against 1.85, 2.07, 1.41 with them).
+        # last ten 0.71, 1.22, 1.54 against 1.88, 1.73, 1.87 with it).
         "alpha_temp": 0.2,
         # One meta-update per iteration (Algorithm 1 as printed) left θ nearly untrained in a
         # 10-minute budget; one off-policy meta-update per critic update, and 1e-3 rates, learn
@@ -82,11 +83,10 @@ TUNED: dict[str, dict] = {
         # critic_check (critic/q_* vs critic/return_*) showed each remaining collapse start
         # when Q climbed 15-17 above the soft return the policy earned. Bootstrapping V̂ on
         # contexts from a slowly following encoder stopped every such climb in the runs
-        # measured. The horizon as terminal and the sequence clock (which episode a state is
-        # in, which nav2d's own observation does not say) fix what the check also showed, but
-        # add nothing measurable: without them the target encoder ends at 2.47, 2.43, 2.31.
-        # They stay because the committed records were made with them.
-        "target_encoder": True, "finite_horizon": True, "sequence_clock": True,
+        # measured (finals 2.47, 2.43, 2.31 at α = 0.2). finite_horizon and sequence_clock,
+        # which fix two other things the check showed, are left off: with them the finals
+        # were 2.27, 2.48, 2.52 and the search less systematic (0.85 of the tasks vs 0.98).
+        "target_encoder": True,
     },
 }
 
