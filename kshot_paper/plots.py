@@ -180,9 +180,9 @@ def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
                 rec = min(mine, key=lambda r: r.config.get("seed", 0))
                 name = "fig3_nav2d_exploration" + ("" if suffix == "kshot" else f"_{suffix}")
                 written += save(fig3_nav2d_exploration(rec), name, figures_dir)
-        checked = [r for r in records if r.config.get("method") == "kshot"
-                   and r.config.get("adaptation") == "reparam" and not r.metric(
-                       "critic/q_test").empty]
+        checked = [r for r in records
+                   if (r.config.get("method"), r.config.get("adaptation")) == FIG3_METHODS["kshot"]
+                   and not r.metric("critic/q_test").empty]
         if checked:
             written += save(critic_check_figure(checked), "nav2d_critic_check", figures_dir)
     else:

@@ -329,7 +329,8 @@ class KShotTrainer:
                 "adapt/step_norm": float(step.detach().sqrt().mean()), **temperature}
 
     @torch.no_grad()
-    def critic_check(self, params, trial: Phase, test: Phase) -> dict[str, float]:
+    def critic_check(self, params, trial: Phase, test: Phase,
+                     seqs: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
         """How far Q_ψ is from what the acting policies earned on this iteration's sequences.
 
         For every step of the trial ⊕ test sequence, the Monte-Carlo soft return
@@ -339,25 +340,22 @@ class KShotTrainer:
         ``critic/q_trial`` vs ``critic/return_trial``, ``critic/q_test`` vs ``critic/return_test``.
         Across-episode bootstrapping decides where the return stops: at the sequence's end, or
         (without it) at each episode's end, where the critic bootstraps instead, so the trial
-        comparison is only made with it. A diagnostic, not used by any update.
+        comparison is only made with it. A diagnostic, not used by any update. ``seqs`` is
+        ``concat_phases(trial, test)`` if the caller has it already.
         """
         cfg = self.cfg
-        seq_obs = torch.cat([trial.obs, test.obs], 1)
-        seq_act = torch.cat([trial.act, test.act], 1)
-        seq_ctx = torch.cat([trial.context, test.context], 1)
-        valid = torch.cat([trial.valid, test.valid], 1)
-        term = torch.cat([trial.terminated, test.terminated], 1)
-        q = self.q_net(seq_obs, seq_act, seq_ctx)
+        seqs = concat_phases(trial, test) if seqs is None else seqs
+        valid = seqs["valid"]
+        q = self.q_net(seqs["obs"], seqs["act"], torch.cat([trial.context, test.context], 1))
         lp_trial = self.policy(trial.obs, trial.context, trial.eps)[1]
-        detached = {k: v.detach() for k, v in params.items()}
-        lp_test = adapt_eqs.batched_policy(self.policy, detached, test.obs, test.context,
+        lp_test = adapt_eqs.batched_policy(self.policy, params, test.obs, test.context,
                                            test.eps)[1]
         lp = torch.cat([lp_trial, lp_test], 1)
-        r = cfg["reward_scale"] * torch.cat([trial.rew, test.rew], 1)
+        r = cfg["reward_scale"] * seqs["rew"]
         soft = torch.where(valid, r - self.alpha * lp, torch.zeros_like(r))
-        stop = term.clone()  # no bootstrap past a termination
+        stop = seqs["terminated"].clone()  # no bootstrap past a termination
         if not cfg["bootstrap_across_episodes"]:
-            stop[:, self.cfg["horizon"] - 1::self.cfg["horizon"]] = True
+            stop |= seqs["episode_end"]
         w = torch.zeros_like(r)
         running = torch.zeros(r.shape[0])
         for t in range(r.shape[1] - 1, -1, -1):
@@ -497,13 +495,14 @@ class KShotTrainer:
         params = self.adapt(trial)
         test = self.run_adapted(self.envs, params, carry)
         feats = np.stack([self.envs[0].unwrapped.task_features(t) for t in tasks])
-        self.replay.add(concat_phases(trial, test), feats)
+        seqs = concat_phases(trial, test)
+        self.replay.add(seqs, feats)
         self.env_steps += trial.n_steps + test.n_steps
         metrics: dict[str, float] = {"train/test_return": float(test.episode_returns().mean())}
         for k, r in enumerate(trial.episode_returns().mean(0).tolist(), start=1):
             metrics[f"train/trial_return_{k}"] = r
         if cfg["method"] != "random":
-            metrics.update(self.critic_check(params, trial, test))
+            metrics.update(self.critic_check(params, trial, test, seqs))
             metrics.update(self.meta_update(params, trial, test))
             losses: dict[str, list[float]] = {}
             for u in range(cfg["critic_updates"]):
