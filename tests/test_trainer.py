@@ -67,7 +67,7 @@ def test_adaptation_none_keeps_theta_and_reparam_moves_it():
         trial, _ = tr.sample_trials(tr.envs, tasks)
         params = tr.adapt(trial)
         theta = dict(tr.policy.named_parameters())
-        diff = max(float((params[k] - v).abs().max()) for k, v in theta.items())
+        diff = max(float((params[k] - v).detach().abs().max()) for k, v in theta.items())
         assert (diff > 0) == moved
 
 
