@@ -6,7 +6,9 @@
 * :func:`method_vs_context_only` — between runs: the method's final test return minus the
   context-only baseline's (``adaptation=none``), resampling the seeds of each.
 
-An interval that holds 0 says the data cannot tell the step from no step.
+An interval that holds 0 says the data cannot tell the step from no step. Runs at another step
+size than their preset's now (kept from before a preset changed) are never pooled with the
+preset's: they get rows of their own.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from kshot_paper.records import Record
+from kshot_paper.records import Record, off_preset_step_size
 
 CONFIDENCE = 0.95
 
@@ -70,16 +72,23 @@ def _is(rec: Record, method: str, adaptation: str) -> bool:
 
 
 def adaptation_effects(records: list[Record], last: int = 5) -> pd.DataFrame:
-    """Both effects for one benchmark's records (the method is eq. 17's K-shot)."""
-    method = [r for r in records if _is(r, "kshot", "reparam")]
+    """Both effects for one benchmark's records (the method is eq. 17's K-shot at its preset's
+    step size). Method runs at another step size get a within-run row of their own, whose
+    ``benchmark`` names it (``"cheetah_dir, β = 0.1"``); they are not compared with context
+    only, which has no step size."""
+    by_beta: dict[float | None, list[Record]] = {}
+    for r in records:
+        if _is(r, "kshot", "reparam"):
+            by_beta.setdefault(off_preset_step_size(r.config), []).append(r)
+    method = by_beta.pop(None, [])
     context = [r for r in records if _is(r, "kshot", "none")]
+    bench = records[0].config.get("benchmark") if records else None
     rows = []
     if method:
-        rows.append(within_run_effect(method, last))
+        rows.append({"benchmark": bench, **within_run_effect(method, last)})
     if method and context:
-        rows.append(method_vs_context_only(method, context))
-    bench = records[0].config.get("benchmark") if records else None
-    df = pd.DataFrame(rows)
-    if not df.empty:
-        df.insert(0, "benchmark", bench)
-    return df
+        rows.append({"benchmark": bench, **method_vs_context_only(method, context)})
+    for beta in sorted(by_beta):
+        rows.append({"benchmark": f"{bench}, β = {beta:g}",
+                     **within_run_effect(by_beta[beta], last)})
+    return pd.DataFrame(rows)

@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kshot_paper import budgets, effects, plots
+from kshot_paper import budgets, config, effects, plots
 from kshot_paper.records import Record
 
 matplotlib.use("Agg")
@@ -119,3 +119,32 @@ def test_long_figure_draws_pearl_dashed_and_theta_dotted_per_benchmark(tmp_path)
     effs = pd.concat([effects.adaptation_effects(v) for v in recs.values()])
     paths = plots.save(plots.adaptation_effect_figure(effs), "effects", tmp_path)
     assert all(p.stat().st_size > 0 for p in paths)
+
+
+def test_runs_at_another_step_size_get_their_own_effect_row_and_theta_line():
+    steps = [0, 10]
+
+    def at(beta, seed, adapted, unadapted):
+        rec = fake_record("kshot", "reparam", seed, steps, adapted, unadapted)
+        rec.config.update(preset="long", inner_lr=beta)
+        return rec
+
+    now = config.preset_inner_lr("cheetah_dir", "long", "reparam")
+    recs = [at(now, 1, [0.0, 5.0], [0.0, 4.0]), at(0.1, 1, [0.0, 2.0], [0.0, 9.0]),
+            fake_record("kshot", "none", 1, steps, [0.0, 1.0], [0.0, 1.0])]
+    recs[2].config["preset"] = "long"
+    df = effects.adaptation_effects(recs, last=1)
+    assert list(zip(df.benchmark, df.effect, strict=True)) == [
+        ("cheetah_dir", "θ' − θ (same run)"), ("cheetah_dir", "method − context only (final)"),
+        ("cheetah_dir, β = 0.1", "θ' − θ (same run)")]
+    assert list(df["mean"]) == pytest.approx([1.0, 4.0, -7.0])  # never pooled across β
+    only_old = effects.adaptation_effects(recs[1:], last=1)
+    assert list(only_old.benchmark) == ["cheetah_dir, β = 0.1"]
+
+    fig = plots.fig4_long({"cheetah_dir": recs})
+    theta = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":"]
+    assert [ln.get_label() for ln in theta] == ["K-shot: θ before the step"]
+    assert list(theta[0].get_ydata()) == [0.0, 4.0]  # the preset's run alone, not a mean
+    fig = plots.fig4_long({"cheetah_dir": recs[1:]})
+    theta = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":"]
+    assert [ln.get_label() for ln in theta] == ["K-shot, β = 0.1: θ before the step"]
