@@ -461,7 +461,7 @@ def test_critic_update_on_a_batch_cut_to_its_longest_sequence_is_the_masked_upda
                                    mask=mask)
     want = torch.autograd.grad(loss_q + loss_v, params, allow_unused=True)
     assert out["loss/q"] == pytest.approx(float(loss_q.detach()), rel=1e-6)
-    assert out["loss/v"] == pytest.approx(float(loss_v), rel=1e-6)
+    assert out["loss/v"] == pytest.approx(float(loss_v.detach()), rel=1e-6)
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, torch.zeros_like(g) if w is None else w,
                                    rtol=1e-5, atol=1e-7)
