@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from kshot_paper.records import Record, off_preset_step_size
+from kshot_paper.records import Record, by_step_size
 
 CONFIDENCE = 0.95
 
@@ -76,10 +76,7 @@ def adaptation_effects(records: list[Record], last: int = 5) -> pd.DataFrame:
     step size). Method runs at another step size get a within-run row of their own, whose
     ``benchmark`` names it (``"cheetah_dir, β = 0.1"``); they are not compared with context
     only, which has no step size."""
-    by_beta: dict[float | None, list[Record]] = {}
-    for r in records:
-        if _is(r, "kshot", "reparam"):
-            by_beta.setdefault(off_preset_step_size(r.config), []).append(r)
+    by_beta = by_step_size([r for r in records if _is(r, "kshot", "reparam")])
     method = by_beta.pop(None, [])
     context = [r for r in records if _is(r, "kshot", "none")]
     bench = records[0].config.get("benchmark") if records else None

@@ -22,7 +22,7 @@ import seaborn as sns
 from matplotlib.patches import Circle, Polygon
 
 from kshot_paper.envs.nav2d import CORNERS, ZERO_AREA_RADIUS
-from kshot_paper.records import METHOD_LABELS, Record, curves, off_preset_step_size
+from kshot_paper.records import METHOD_LABELS, Record, by_step_size, curves
 
 TRIAL_COLOURS = sns.color_palette("Set2", 8)
 # one colour per method in every figure
@@ -126,7 +126,7 @@ PEARL_CAPTION = ("PEARL (dashed): a reimplementation's single seed; its return i
 def fig4_long(records_by_benchmark: dict[str, list[Record]]):
     """One panel per MuJoCo benchmark: every method's test-phase return (mean ± std band over
     seeds), the method's unadapted θ from the same context (dotted; its runs at the preset's
-    step size where there are any) and PEARL (dashed)."""
+    step size where there are any, else those at one other step size) and PEARL (dashed)."""
     from kshot_paper.budgets import PEARL_LABEL, pearl_curve
 
     sns.set_theme(style="whitegrid")
@@ -138,13 +138,13 @@ def fig4_long(records_by_benchmark: dict[str, list[Record]]):
         learning_curves(records, ax)
         method = [r for r in records if (r.config.get("method"), r.config.get("adaptation"))
                   == FIG3_METHODS["kshot"]]
-        # θ of the runs at the preset's step size; runs kept at another one only without them
-        at_preset = [r for r in method if off_preset_step_size(r.config) is None]
-        shown = at_preset or method
-        un = curves(shown, "test/return_unadapted", align=True)
+        # θ of the runs at the preset's step size; without them, of one kept step size (the
+        # smallest), never a mean across step sizes
+        groups = by_step_size(method)
+        beta = None if None in groups else min(groups, default=None)
+        un = curves(groups.get(beta, []), "test/return_unadapted", align=True)
         if not un.empty:
             mean = un.groupby("env_steps").value.mean()
-            beta = off_preset_step_size(shown[0].config)
             ax.plot(mean.index, mean.values, ls=":", lw=1.3,
                     color=METHOD_COLOURS[METHOD_LABELS[("kshot", "reparam")]],
                     label="K-shot" + ("" if beta is None else f", β = {beta:g}")

@@ -71,6 +71,15 @@ def off_preset_step_size(config: dict) -> float | None:
     return None if config["inner_lr"] == want else config["inner_lr"]
 
 
+def by_step_size(records: list[Record]) -> dict[float | None, list[Record]]:
+    """``records`` grouped by :func:`off_preset_step_size` (key None: at the preset's own step
+    size), so that runs of different step sizes are never pooled."""
+    groups: dict[float | None, list[Record]] = {}
+    for rec in records:
+        groups.setdefault(off_preset_step_size(rec.config), []).append(rec)
+    return groups
+
+
 #: the status of a run folder whose JSON is cut short: sacred rewrites ``run.json`` and
 #: ``metrics.json`` in place at every heartbeat, so a run killed mid-write (SIGKILL, a lost
 #: node) can leave either of them empty or truncated.
