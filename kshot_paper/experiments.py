@@ -98,11 +98,20 @@ def expected_config(spec: RunSpec) -> dict:
                            {**updates, **dict(spec.updates), "seed": spec.seed})
 
 
+#: Keys only the adaptation step reads: a run with ``adaptation="none"`` (context only, the
+#: oracle, random) computes the same whatever they hold, so a preset's new step size leaves
+#: its records current.
+STEP_ONLY_KEYS = frozenset({"inner_lr", "first_order"})
+
+
 def config_differences(config: dict, expected: dict) -> dict[str, tuple]:
     """``{key: (recorded, expected)}`` for the keys both configs hold that differ, other than
-    those that leave what a run computes alone (:data:`RESUMABLE_DIFFERENCES`). A key only one
+    those that leave what a run computes alone (:data:`RESUMABLE_DIFFERENCES`, and
+    :data:`STEP_ONLY_KEYS` between two runs that take no adaptation step). A key only one
     side holds is not compared: records keep the keys of the code that wrote them."""
     keys = (set(config) & set(expected)) - RESUMABLE_DIFFERENCES
+    if config.get("adaptation") == expected.get("adaptation") == "none":
+        keys -= STEP_ONLY_KEYS
     return {k: (config[k], expected[k]) for k in sorted(keys)
             if _norm(config[k]) != _norm(expected[k])}
 
@@ -219,6 +228,23 @@ class RunLock:
                   "since": datetime.now(UTC).isoformat(timespec="seconds"), **extra}
         os.ftruncate(self.fd, 0)
         os.pwrite(self.fd, (json.dumps(holder) + "\n").encode(), 0)
+
+    def held(self) -> bool:
+        """Whether a live process holds the lock now (tested with a shared lock taken and
+        dropped at once; a missing lock file is not created)."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except FileNotFoundError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            return False
+        except OSError as err:
+            if err.errno in (errno.EAGAIN, errno.EACCES):
+                return True
+            raise
+        finally:
+            os.close(fd)
 
     def holder(self) -> dict:
         try:
@@ -523,6 +549,100 @@ def sweep(specs: list[RunSpec], store: str | Path, publish_dir: str | Path | Non
     return result
 
 
+# --- what a sweep would do, without doing it -----------------------------------------
+
+def training_minutes(record: Record) -> float | None:
+    """Wall-clock minutes a whole run of ``record``'s config took, from its ``run.json``
+    times; a resumed run's segment is scaled to the full run by the iterations it did."""
+    try:
+        run = json.loads((record.path / "run.json").read_text())
+        took = (datetime.fromisoformat(run["stop_time"])
+                - datetime.fromisoformat(run["start_time"])).total_seconds() / 60
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    total = record.config.get("n_iterations")
+    start = (record.info.get("resumed_from") or {}).get("iteration", 0)
+    if not total or start >= total:
+        return None
+    return took * total / (total - start)
+
+
+def _last_env_steps(record: Record) -> int | None:
+    steps = record.metric("test/return")["step"]
+    return int(steps.max()) if len(steps) else None
+
+
+def plan(specs: list[RunSpec], store: str | Path,
+         publish_dir: str | Path | None = None) -> list[dict]:
+    """What :func:`sweep` would do with ``specs``, without training, publishing or locking
+    anything: one row per spec with its ``state`` (``committed``, ``completed`` (in the store,
+    not yet published), ``stale`` (published with another config), ``running`` (another
+    sweep holds it), ``resume`` (from a checkpoint) or ``new``),
+    ``where`` (the record or checkpoint), ``env_steps`` (at its last evaluation) and
+    ``minutes``: what a COMPLETED record of the same method and benchmark took, on the CPU
+    named in ``cpu`` (None where no such record exists)."""
+    store = Path(store)
+    rows = []
+    for spec in specs:
+        exp = expected_config(spec)
+        row = {"run": spec.name, "method": spec.method, "seed": spec.seed, "state": "new",
+               "where": None, "env_steps": None, "minutes": None, "cpu": None}
+        published = Path(publish_dir) / spec.name if publish_dir else None
+        if published is not None and stale_records([spec], publish_dir, [exp]):
+            row.update(state="stale", where=str(published))
+        elif (rec := existing(spec, publish_dir, exp) if publish_dir else None) is not None:
+            row.update(state="committed", where=str(rec.path), env_steps=_last_env_steps(rec))
+        elif (rec := existing(spec, store, exp)) is not None:
+            row.update(state="completed", where=str(rec.path), env_steps=_last_env_steps(rec))
+        elif (ckpt := resumable(spec, store)) is not None:
+            rec = load_record(ckpt, strict=False)
+            running = RunLock(spec, store).held()
+            row.update(state="running" if running else "resume", where=str(ckpt),
+                       env_steps=_last_env_steps(rec))
+        elif RunLock(spec, store).held():
+            row.update(state="running")
+        rows.append(row)
+    for row, spec in zip(rows, specs, strict=True):
+        sources = [publish_dir, store] if publish_dir else [store]
+        done = [r for d in sources if Path(d).exists()
+                for r in load_records(d, status="COMPLETED", **_timing_match(spec))]
+        times = [(m, r) for r in done if (m := training_minutes(r)) is not None]
+        if times:
+            minutes, rec = times[-1]
+            row["minutes"] = round(minutes, 1)
+            row["cpu"] = json.loads((rec.path / "run.json").read_text()).get(
+                "host", {}).get("cpu")
+    return rows
+
+
+def _timing_match(spec: RunSpec) -> dict:
+    """The config keys that set a run's cost: the method's, not its seed or step size."""
+    match = spec.config_match()
+    match.pop("seed")
+    return match
+
+
+def format_plan(rows: list[dict]) -> str:
+    """The ``--plan`` table, one line per run, and what is left in all."""
+    words = {"committed": "committed", "completed": "completed, to publish",
+             "stale": "published with another config", "running": "running now",
+             "resume": "resumes", "new": "to run"}
+    lines = []
+    for r in rows:
+        text = f"{r['run']:<24} {words[r['state']]}"
+        if r["env_steps"] is not None:
+            text += f" at {r['env_steps']:,} env steps"
+        if r["where"] is not None:
+            text += f" ({r['where']})"
+        if r["state"] in ("new", "resume", "running"):
+            text += (f"; a full run took {r['minutes']:.0f} min on {r['cpu'] or 'its CPU'}"
+                     if r["minutes"] is not None else "; no finished run to time it by")
+        lines.append(text)
+    left = [r for r in rows if r["state"] in ("new", "resume", "running")]
+    lines.append(f"{len(rows) - len(left)} of {len(rows)} runs done, {len(left)} left")
+    return "\n".join(lines)
+
+
 def run_grid(benchmark: str, preset: str, methods: dict[str, int] | list[str],
              seeds: int | list[int] = 2, runs_dir: str | Path = "runs",
              parallel: int | None = None, train: bool = True, updates: dict | None = None,
@@ -629,6 +749,9 @@ def main(argv: list[str] | None = None) -> int:
                     "each resuming from its last checkpoint (default 2)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a config update for every run (repeatable)")
+    ap.add_argument("--plan", action="store_true", help="say which runs are committed, "
+                    "which resume from a checkpoint and which would start, and how long a "
+                    "finished run of each method took; train nothing")
     args = ap.parse_args(argv)
     methods = _method_counts(args.methods) if args.methods else default_methods(args.preset)
     updates = tuple(sorted(_config_updates(args.set).items()))
@@ -637,6 +760,9 @@ def main(argv: list[str] | None = None) -> int:
                                        if args.preset == "long" else None)
     specs = [RunSpec(args.benchmark, args.preset, m, s, updates) for m, n in methods.items()
              for s in range(1, n + 1)]
+    if args.plan:
+        print(format_plan(plan(specs, store, publish_dir)))
+        return 0
     try:
         result = sweep(specs, store, publish_dir, address=args.address,
                        parallel=args.parallel, retries=args.retries)

@@ -8,7 +8,7 @@ import pytest
 
 from kshot_paper import experiments
 from kshot_paper.checkpoint import CHECKPOINT_NAME
-from kshot_paper.records import load_records
+from kshot_paper.records import Record, load_records
 
 
 @pytest.fixture(scope="module")
@@ -150,6 +150,18 @@ def test_keys_only_one_config_holds_and_run_local_keys_are_not_differences():
     assert experiments.config_differences({"seed": 1}, {"seed": 2}) == {"seed": (1, 2)}
 
 
+def test_a_step_size_is_a_difference_only_between_runs_that_take_the_step():
+    old = {"adaptation": "none", "inner_lr": 0.1, "first_order": False, "seed": 1}
+    now = {"adaptation": "none", "inner_lr": 0.03, "first_order": True, "seed": 1}
+    assert experiments.config_differences(old, now) == {}
+    stepping = {**old, "adaptation": "reparam"}
+    assert experiments.config_differences(stepping, {**now, "adaptation": "reparam"}) == {
+        "first_order": (False, True), "inner_lr": (0.1, 0.03)}
+    # a method change is still seen, step size and all
+    assert set(experiments.config_differences(old, {**now, "adaptation": "reparam"})) == {
+        "adaptation", "first_order", "inner_lr"}
+
+
 def test_a_long_sweep_trains_each_adaptation_at_the_presets_step_size():
     from kshot_paper.config import PRESETS
 
@@ -162,3 +174,57 @@ def test_a_long_sweep_trains_each_adaptation_at_the_presets_step_size():
     old = experiments.RunSpec("cheetah_dir", "long", "kshot", 1, (("inner_lr", 0.1),))
     assert old.name == "kshot_seed1_inner_lr-0.1"
     assert experiments.expected_config(old)["inner_lr"] == 0.1
+
+
+def test_plan_says_what_a_sweep_would_do_and_changes_nothing(grid, tmp_path, capsys):
+    root, recs = grid
+    killed = load_records(root / "runs", method="kshot")[0]
+    store = tmp_path / "runs"
+    copy = store / "1"
+    copy.mkdir(parents=True)
+    for f in killed.path.iterdir():
+        (copy / f.name).write_bytes(f.read_bytes())
+    run_json = json.loads((copy / "run.json").read_text())
+    run_json["status"] = "INTERRUPTED"
+    (copy / "run.json").write_text(json.dumps(run_json))
+    pub = tmp_path / "pub"
+    shutil.copytree(root / "pub" / "random_seed1", pub / "random_seed1")
+    specs = [experiments.RunSpec("cheetah_dir", "smoke", m, s)
+             for m, s in (("kshot", 1), ("random", 1), ("oracle", 1))]
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    rows = {r["run"]: r for r in experiments.plan(specs, store, pub)}
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert rows["kshot_seed1"]["state"] == "resume"
+    assert rows["kshot_seed1"]["where"] == str(copy)
+    assert rows["kshot_seed1"]["env_steps"] == int(killed.metric("test/return")["step"].max())
+    assert rows["random_seed1"]["state"] == "committed"
+    assert rows["oracle_seed1"]["state"] == "new" and rows["oracle_seed1"]["minutes"] is None
+    # only COMPLETED records time a method: the interrupted copy does not
+    assert rows["kshot_seed1"]["minutes"] is None
+    assert rows["random_seed1"]["minutes"] == pytest.approx(
+        experiments.training_minutes(load_records(pub)[0]), abs=0.05)
+    # a sweep holding the lock makes the checkpointed run "running", not "resume"
+    lock = experiments.RunLock(specs[0], store)
+    assert lock.acquire()
+    try:
+        assert experiments.plan(specs[:1], store, pub)[0]["state"] == "running"
+    finally:
+        lock.release()
+    assert experiments.plan(specs[:1], store, pub)[0]["state"] == "resume"
+    text = experiments.format_plan(list(rows.values()))
+    assert text.splitlines()[-1] == "1 of 3 runs done, 2 left"
+    assert experiments.main(["--benchmark", "cheetah_dir", "--preset", "smoke", "--plan",
+                             "kshot=1", "--store", str(store), "--publish-dir", str(pub)]) == 0
+    out = capsys.readouterr().out
+    assert "kshot_seed1" in out and "resumes at" in out
+
+
+def test_a_resumed_runs_time_is_scaled_to_the_whole_run(grid, tmp_path):
+    root, _ = grid
+    rec = load_records(root / "pub", method="kshot")[0]
+    whole = experiments.training_minutes(rec)
+    assert whole is not None and whole > 0
+    n = rec.config["n_iterations"]
+    half = Record(rec.path, rec.config, {**rec.info, "resumed_from": {
+        "iteration": n // 2, "path": "1"}}, rec.status, rec.metrics, None)
+    assert experiments.training_minutes(half) == pytest.approx(whole * n / (n - n // 2))
