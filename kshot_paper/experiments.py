@@ -42,7 +42,7 @@ from pathlib import Path
 from tqdm.std import tqdm  # text bars: no widget state left in executed notebooks
 
 from kshot_paper.checkpoint import CHECKPOINT_NAME, RESUMABLE_DIFFERENCES, _norm
-from kshot_paper.records import Record, load_record, load_records
+from kshot_paper.records import Record, load_record, load_records, matches
 from kshot_paper.records import publish as publish_record
 
 #: method name → (named configs, config updates) on top of ``<benchmark> <preset>``.
@@ -602,11 +602,12 @@ def plan(specs: list[RunSpec], store: str | Path,
         elif RunLock(spec, store).held():
             row.update(state="running")
         rows.append(row)
+    sources = [publish_dir, store] if publish_dir else [store]
+    done = [r for d in sources if Path(d).exists() for r in load_records(d)]
     for row, spec in zip(rows, specs, strict=True):
-        sources = [publish_dir, store] if publish_dir else [store]
-        done = [r for d in sources if Path(d).exists()
-                for r in load_records(d, status="COMPLETED", **_timing_match(spec))]
-        times = [(m, r) for r in done if (m := training_minutes(r)) is not None]
+        match = _timing_match(spec)
+        times = [(m, r) for r in done if matches(r.config, **match)
+                 and (m := training_minutes(r)) is not None]
         if times:
             minutes, rec = times[-1]
             row["minutes"] = round(minutes, 1)

@@ -190,9 +190,15 @@ def load_records(root: str | Path, status: str | None = "COMPLETED", **match) ->
         rec = load_record(cfg_path.parent, strict=False)
         if status is not None and rec.status != status:
             continue
-        if all(rec.config.get(k) == v for k, v in match.items()):
+        if matches(rec.config, **match):
             out.append(rec)
     return out
+
+
+def matches(config: dict, **match) -> bool:
+    """Whether ``config`` holds every ``key=value`` of ``match`` (the filter of
+    :func:`load_records`)."""
+    return all(config.get(k) == v for k, v in match.items())
 
 
 def curves(records: list[Record], name: str = "test/return", align: bool = False) -> pd.DataFrame:
