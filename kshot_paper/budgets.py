@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from kshot_paper.records import Record
+from kshot_paper.records import Record, off_preset_step_size
 
 PEARL_CSV = Path(__file__).with_name("data") / "pearl_x35f.csv"
 PEARL_LABEL = "PEARL (reimplementation x35f/meta_rl, 1 seed)"
@@ -82,3 +82,97 @@ def _mean_std(v: np.ndarray) -> str:
     if len(v) == 1:
         return f"{v[0]:.0f}"
     return f"{v.mean():.0f} ± {v.std(ddof=1):.0f}"
+
+
+#: the README table's method names, in its row order (key: config ``method``, ``adaptation``)
+SHORT_LABELS = {
+    ("kshot", "reparam"): "K-shot (eq. 17)",
+    ("kshot", "score"): "score function (eq. 12)",
+    ("kshot", "none"): "context only",
+    ("oracle", "none"): "oracle",
+    ("random", "none"): "random",
+}
+LONG_BENCHMARKS = ("cheetah_dir", "cheetah_vel", "ant_dir")
+
+
+def _row_key(config: dict) -> tuple[int, float]:
+    key = (config.get("method", "kshot"), config.get("adaptation", "reparam"))
+    order = list(SHORT_LABELS).index(key) if key in SHORT_LABELS else len(SHORT_LABELS)
+    beta = off_preset_step_size(config)
+    return order, -1.0 if beta is None else beta
+
+
+def _row_label(config: dict, n: int) -> str:
+    key = (config.get("method", "kshot"), config.get("adaptation", "reparam"))
+    label = SHORT_LABELS.get(key, f"{key[0]}/{key[1]}")
+    if key[1] in ("reparam", "score"):
+        beta = off_preset_step_size(config)
+        label += (f", β = {config['inner_lr']:g}" if beta is None
+                  else f", off-preset β = {beta:g}")
+    return label + (f" ×{n}" if n > 1 else "")
+
+
+def readme_rows(benchmark: str, records: list[Record], budgets=BUDGETS) -> list[list[str]]:
+    """The README's rows of one benchmark: per method (runs of different step sizes apart),
+    mean ± std over seeds at each budget and, for a method that adapts, θ's own return (no
+    step) at the last budget; then PEARL's row. Empty when there is no record."""
+    groups: dict[tuple[int, float], list[Record]] = {}
+    for rec in records:
+        groups.setdefault(_row_key(rec.config), []).append(rec)
+    rows = []
+    for key in sorted(groups):
+        recs = groups[key]
+        cells = [benchmark, _row_label(recs[0].config, len(recs))]
+        for b in budgets:
+            cells.append(_mean_std(np.array([_at(r, "test/return", b) for r in recs])))
+        adapts = recs[0].config.get("adaptation") in ("reparam", "score")
+        cells.append(_mean_std(np.array([_at(r, "test/return_unadapted", budgets[-1])
+                                         for r in recs])) if adapts else "")
+        rows.append(cells)
+    if rows:
+        pearl = [pearl_at(benchmark, b) for b in budgets]
+        rows.append([benchmark, "PEARL", *(f"{p:.0f}" if np.isfinite(p) else "—"
+                                            for p in pearl), ""])
+    return rows
+
+
+def _at(rec: Record, metric: str, budget: float) -> float:
+    m = rec.metric(metric)
+    return at_steps(m.step, m.value, budget) if len(m) else float("nan")
+
+
+def readme_table(root: str | Path = "records/long", benchmarks=LONG_BENCHMARKS,
+                 budgets=BUDGETS) -> str:
+    """The README's long-preset table, drawn from the COMPLETED records under
+    ``root/<benchmark>``: paste the output of ``python -m kshot_paper.budgets`` there."""
+    from kshot_paper.records import load_records
+
+    head = ["benchmark", "method", *(f"{b // 1000} k" for b in budgets),
+            f"θ (no step), {budgets[-1] // 1000} k"]
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+    for bench in benchmarks:
+        for cells in readme_rows(bench, load_records(Path(root) / bench), budgets):
+            numbers = [c.replace("-", "−") for c in cells[2:]]  # typographic minus, as the prose
+            lines.append(("| " + " | ".join(cells[:2] + numbers) + " |").replace("|  |", "| |"))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m kshot_paper.budgets [ROOT]``: print the README's long-preset table from the
+    records under ROOT (default ``records/long``)."""
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m kshot_paper.budgets", description=main.__doc__)
+    p.add_argument("root", nargs="?", default="records/long")
+    args = p.parse_args(argv)
+    if not Path(args.root).is_dir():
+        print(f"no such folder: {args.root} (expected the long records, e.g. records/long)",
+              file=sys.stderr)
+        return 2
+    print(readme_table(args.root))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -148,3 +148,40 @@ def test_runs_at_another_step_size_get_their_own_effect_row_and_theta_line():
     fig = plots.fig4_long({"cheetah_dir": recs[1:]})
     theta = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":"]
     assert [ln.get_label() for ln in theta] == ["K-shot, β = 0.1: θ before the step"]
+
+
+def test_readme_rows_keep_step_sizes_apart_and_give_theta_only_where_a_step_is_taken():
+    steps = [0, 250_000, 500_000]
+    now = config.preset_inner_lr("cheetah_dir", "long", "reparam")
+
+    def run(method, adaptation, seed, adapted, unadapted=None, beta=None):
+        rec = fake_record(method, adaptation, seed, steps, adapted, unadapted)
+        rec.config["preset"] = "long"
+        if beta is not None:
+            rec.config["inner_lr"] = beta
+        return rec
+
+    recs = [run("random", "none", 1, [0.0, -10.0, -20.0]),
+            run("kshot", "reparam", 1, [0.0, 200.0, 400.0], [0.0, 100.0, 300.0], beta=now),
+            run("kshot", "reparam", 2, [0.0, 400.0, 800.0], [0.0, 300.0, 500.0], beta=now),
+            run("kshot", "reparam", 1, [0.0, 50.0, 100.0], [0.0, 60.0, 90.0], beta=0.1),
+            run("kshot", "none", 1, [0.0, 20.0, 40.0], [0.0, 20.0, 40.0])]
+    rows = budgets.readme_rows("cheetah_dir", recs)
+    assert [r[1] for r in rows] == [f"K-shot (eq. 17), β = {now:g} ×2",
+                                    "K-shot (eq. 17), off-preset β = 0.1",
+                                    "context only", "random", "PEARL"]
+    # 100 k: 80 and 160 -> 120 ± 57; 500 k: 400 and 800; θ at 500 k: 300 and 500
+    assert rows[0][2:] == ["120 ± 57", "360 ± 170", "600 ± 283", "400 ± 141"]
+    assert rows[1][2:] == ["20", "60", "100", "90"]  # never pooled with the preset's β
+    assert rows[2][-1] == rows[3][-1] == ""  # no step, so no θ column
+    assert rows[4][2:] == ["601", "897", "1077", ""]
+    assert budgets.readme_rows("ant_dir", []) == []
+
+
+def test_the_readme_long_table_is_the_one_the_committed_records_give():
+    root = Path(__file__).resolve().parents[1]
+    table = budgets.readme_table(root / "records" / "long")
+    assert table.count("\n") >= 4, "no long record found"
+    assert table in (root / "README.md").read_text(), (
+        "README's long-preset table differs from the records: paste the output of "
+        "`python -m kshot_paper.budgets` into it")
