@@ -572,6 +572,24 @@ def _last_env_steps(record: Record) -> int | None:
     return int(steps.max()) if len(steps) else None
 
 
+def steps_per_minute(run_dir: str | Path) -> float | None:
+    """Env steps a minute of a run in progress, over the evaluations this segment of it logged
+    (a resumed run's replayed metrics carry the time of the resume, so the first minute of a
+    segment is left out); None before it has two evaluations or while its files are cut short."""
+    try:
+        run = json.loads((Path(run_dir) / "run.json").read_text())
+        curve = json.loads((Path(run_dir) / "metrics.json").read_text())["test/return"]
+        start = datetime.fromisoformat(run["start_time"]).timestamp()
+        times = [datetime.fromisoformat(t).timestamp() for t in curve["timestamps"]]
+        steps = curve["steps"]
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    own = [i for i, t in enumerate(times) if t > start + 60]
+    if len(own) < 2 or times[own[-1]] <= times[own[0]]:
+        return None
+    return 60 * (steps[own[-1]] - steps[own[0]]) / (times[own[-1]] - times[own[0]])
+
+
 def plan(specs: list[RunSpec], store: str | Path,
          publish_dir: str | Path | None = None) -> list[dict]:
     """What :func:`sweep` would do with ``specs``, without training, publishing or locking
@@ -580,13 +598,17 @@ def plan(specs: list[RunSpec], store: str | Path,
     sweep holds it), ``resume`` (from a checkpoint) or ``new``),
     ``where`` (the record or checkpoint), ``env_steps`` (at its last evaluation) and
     ``minutes``: what a COMPLETED record of the same method and benchmark took, on the CPU
-    named in ``cpu`` (None where no such record exists)."""
+    named in ``cpu`` (None where no such record exists); for a run in progress ``rate``, its
+    env steps a minute, and for it and a run to resume ``left``, the minutes it still needs
+    (from that rate, else from ``minutes``; None where neither is known or the budget is not
+    counted in env steps)."""
     store = Path(store)
     rows = []
     for spec in specs:
         exp = expected_config(spec)
         row = {"run": spec.name, "method": spec.method, "seed": spec.seed, "state": "new",
-               "where": None, "env_steps": None, "minutes": None, "cpu": None}
+               "where": None, "env_steps": None, "minutes": None, "cpu": None,
+               "rate": None, "left": None, "budget": exp.get("max_env_steps")}
         published = Path(publish_dir) / spec.name if publish_dir else None
         if published is not None and stale_records([spec], publish_dir, [exp]):
             row.update(state="stale", where=str(published))
@@ -598,7 +620,8 @@ def plan(specs: list[RunSpec], store: str | Path,
             rec = load_record(ckpt, strict=False)
             running = RunLock(spec, store).held()
             row.update(state="running" if running else "resume", where=str(ckpt),
-                       env_steps=_last_env_steps(rec))
+                       env_steps=_last_env_steps(rec),
+                       rate=steps_per_minute(ckpt) if running else None)
         elif RunLock(spec, store).held():
             row.update(state="running")
         rows.append(row)
@@ -613,7 +636,19 @@ def plan(specs: list[RunSpec], store: str | Path,
             row["minutes"] = round(minutes, 1)
             row["cpu"] = json.loads((rec.path / "run.json").read_text()).get(
                 "host", {}).get("cpu")
+        row["left"] = _minutes_left(row)
     return rows
+
+
+def _minutes_left(row: dict) -> float | None:
+    budget, done = row["budget"], row["env_steps"] or 0
+    if row["state"] not in ("running", "resume") or not budget:
+        return None
+    if row["rate"]:
+        return round(max(budget - done, 0) / row["rate"], 1)
+    if row["minutes"] is not None:
+        return round(row["minutes"] * max(1 - done / budget, 0), 1)
+    return None
 
 
 def _timing_match(spec: RunSpec) -> dict:
@@ -635,9 +670,13 @@ def format_plan(rows: list[dict]) -> str:
             text += f" at {r['env_steps']:,} env steps"
         if r["where"] is not None:
             text += f" ({r['where']})"
-        if r["state"] in ("new", "resume", "running"):
+        if r.get("rate"):
+            text += f"; {r['rate'] / 1000:.1f} k env steps a minute"
+        elif r["state"] in ("new", "resume", "running"):
             text += (f"; a full run took {r['minutes']:.0f} min on {r['cpu'] or 'its CPU'}"
                      if r["minutes"] is not None else "; no finished run to time it by")
+        if r.get("left") is not None:
+            text += f", about {r['left']:.0f} min left"
         lines.append(text)
     left = [r for r in rows if r["state"] in ("new", "resume", "running")]
     lines.append(f"{len(rows) - len(left)} of {len(rows)} runs done, {len(left)} left")

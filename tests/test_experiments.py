@@ -228,3 +228,29 @@ def test_a_resumed_runs_time_is_scaled_to_the_whole_run(grid, tmp_path):
     half = Record(rec.path, rec.config, {**rec.info, "resumed_from": {
         "iteration": n // 2, "path": "1"}}, rec.status, rec.metrics, None)
     assert experiments.training_minutes(half) == pytest.approx(whole * n / (n - n // 2))
+
+
+def test_a_run_in_progress_is_timed_by_its_own_evaluations_and_given_the_minutes_left(tmp_path):
+    run = tmp_path / "7"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"start_time": "2026-01-01T00:00:00",
+                                              "status": "RUNNING"}))
+    # a resumed run: its replayed evaluations carry the resume's time, then its own follow
+    curve = {"steps": [1000, 3000, 5000, 9000],
+             "timestamps": ["2026-01-01T00:00:01", "2026-01-01T00:00:01",
+                            "2026-01-01T00:02:00", "2026-01-01T00:04:00"],
+             "values": [0.0, 1.0, 2.0, 3.0]}
+    (run / "metrics.json").write_text(json.dumps({"test/return": curve}))
+    assert experiments.steps_per_minute(run) == pytest.approx(2000.0)  # 4000 steps in 2 min
+    (run / "metrics.json").write_text('{"test/return": {"steps": [1')  # cut short mid-write
+    assert experiments.steps_per_minute(run) is None
+    row = {"run": "kshot_seed1", "state": "running", "where": str(run), "env_steps": 9000,
+           "minutes": 300.0, "cpu": "x", "rate": 2000.0, "budget": 10_000}
+    assert experiments._minutes_left(row) == pytest.approx(0.5)  # its rate, not 300 min
+    resume = dict(row, state="resume", rate=None, env_steps=2500)
+    assert experiments._minutes_left(resume) == pytest.approx(225.0)  # 3/4 of a full run
+    assert experiments._minutes_left(dict(resume, budget=None)) is None
+    row["left"], resume["left"] = 0.5, 225.0
+    text = experiments.format_plan([row, resume])
+    assert "2.0 k env steps a minute, about 0 min left" in text.splitlines()[0]
+    assert "a full run took 300 min on x, about 225 min left" in text.splitlines()[1]
