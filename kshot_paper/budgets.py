@@ -108,7 +108,7 @@ def _row_label(config: dict, n: int) -> str:
     if key[1] in ("reparam", "score"):
         beta = off_preset_step_size(config)
         label += (f", β = {config['inner_lr']:g}" if beta is None
-                  else f", off-preset β = {beta:g}")
+                  else f", β = {beta:g} (off preset)")
     return label + (f" ×{n}" if n > 1 else "")
 
 
@@ -151,9 +151,11 @@ def readme_table(root: str | Path = "records/long", benchmarks=LONG_BENCHMARKS,
             f"θ (no step), {budgets[-1] // 1000} k"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
     for bench in benchmarks:
-        for cells in readme_rows(bench, load_records(Path(root) / bench), budgets):
+        for i, cells in enumerate(readme_rows(bench, load_records(Path(root) / bench), budgets)):
+            name = cells[0] if i == 0 else ""  # a benchmark is named on its first row only
             numbers = [c.replace("-", "−") for c in cells[2:]]  # typographic minus, as the prose
-            lines.append(("| " + " | ".join(cells[:2] + numbers) + " |").replace("|  |", "| |"))
+            lines.append(("| " + " | ".join([name, cells[1], *numbers]) + " |")
+                         .replace("|  |", "| |"))
     return "\n".join(lines)
 
 

@@ -168,7 +168,7 @@ def test_readme_rows_keep_step_sizes_apart_and_give_theta_only_where_a_step_is_t
             run("kshot", "none", 1, [0.0, 20.0, 40.0], [0.0, 20.0, 40.0])]
     rows = budgets.readme_rows("cheetah_dir", recs)
     assert [r[1] for r in rows] == [f"K-shot (eq. 17), β = {now:g} ×2",
-                                    "K-shot (eq. 17), off-preset β = 0.1",
+                                    "K-shot (eq. 17), β = 0.1 (off preset)",
                                     "context only", "random", "PEARL"]
     # 100 k: 80 and 160 -> 120 ± 57; 500 k: 400 and 800; θ at 500 k: 300 and 500
     assert rows[0][2:] == ["120 ± 57", "360 ± 170", "600 ± 283", "400 ± 141"]
