@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from kshot_paper.records import Record, off_preset_step_size
+from kshot_paper.records import Record, load_records, off_preset_step_size
 
 PEARL_CSV = Path(__file__).with_name("data") / "pearl_x35f.csv"
 PEARL_LABEL = "PEARL (reimplementation x35f/meta_rl, 1 seed)"
@@ -51,11 +51,10 @@ def budget_table(records: list[Record], budgets=BUDGETS,
     between a run's evaluations), the per-seed values, and PEARL's value at the same steps."""
     rows: dict[str, dict] = {}
     for rec in records:
-        m = rec.metric(metric)
         row = rows.setdefault(rec.label, {"method": rec.label, "seeds": []})
         row["seeds"].append(rec.config.get("seed"))
         for b in budgets:
-            row.setdefault(b, []).append(at_steps(m.step, m.value, b))
+            row.setdefault(b, []).append(_at(rec, metric, b))
     out = []
     for row in rows.values():
         line = {"method": row["method"], "seeds": len(row["seeds"])}
@@ -95,15 +94,19 @@ SHORT_LABELS = {
 LONG_BENCHMARKS = ("cheetah_dir", "cheetah_vel", "ant_dir")
 
 
+def _method_key(config: dict) -> tuple[str, str]:
+    return config.get("method", "kshot"), config.get("adaptation", "reparam")
+
+
 def _row_key(config: dict) -> tuple[int, float]:
-    key = (config.get("method", "kshot"), config.get("adaptation", "reparam"))
+    key = _method_key(config)
     order = list(SHORT_LABELS).index(key) if key in SHORT_LABELS else len(SHORT_LABELS)
     beta = off_preset_step_size(config)
     return order, -1.0 if beta is None else beta
 
 
 def _row_label(config: dict, n: int) -> str:
-    key = (config.get("method", "kshot"), config.get("adaptation", "reparam"))
+    key = _method_key(config)
     label = SHORT_LABELS.get(key, f"{key[0]}/{key[1]}")
     if key[1] in ("reparam", "score"):
         beta = off_preset_step_size(config)
@@ -125,7 +128,7 @@ def readme_rows(benchmark: str, records: list[Record], budgets=BUDGETS) -> list[
         cells = [benchmark, _row_label(recs[0].config, len(recs))]
         for b in budgets:
             cells.append(_mean_std(np.array([_at(r, "test/return", b) for r in recs])))
-        adapts = recs[0].config.get("adaptation") in ("reparam", "score")
+        adapts = _method_key(recs[0].config)[1] in ("reparam", "score")
         cells.append(_mean_std(np.array([_at(r, "test/return_unadapted", budgets[-1])
                                          for r in recs])) if adapts else "")
         rows.append(cells)
@@ -145,8 +148,6 @@ def readme_table(root: str | Path = "records/long", benchmarks=LONG_BENCHMARKS,
                  budgets=BUDGETS) -> str:
     """The README's long-preset table, drawn from the COMPLETED records under
     ``root/<benchmark>``: paste the output of ``python -m kshot_paper.budgets`` there."""
-    from kshot_paper.records import load_records
-
     head = ["benchmark", "method", *(f"{b // 1000} k" for b in budgets),
             f"θ (no step), {budgets[-1] // 1000} k"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
