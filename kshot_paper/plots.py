@@ -189,7 +189,9 @@ def adaptation_effect_figure(effects_df):
             err = [[max(r["mean"] - lo, 0)], [max(hi - r["mean"], 0)]] if np.isfinite(lo) \
                 else None
             ax.errorbar([r["mean"]], [0], xerr=err, fmt="o", capsize=4, color="tab:blue")
-            ax.text(0.99, 0.95, f"{r['mean']:+.3g} [{lo:+.3g}, {hi:+.3g}], n = {r['n']}",
+            # a side with one seed has no spread to resample: say so instead of "[nan, nan]"
+            span = f"[{lo:+.3g}, {hi:+.3g}]" if err is not None else "(no interval: one seed)"
+            ax.text(0.99, 0.95, f"{r['mean']:+.3g} {span}, n = {r['n']}",
                     transform=ax.transAxes, ha="right", va="top", fontsize=7.5)
             ax.set_ylim(-1, 1.6)
     for ax in axes[-1]:

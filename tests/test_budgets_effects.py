@@ -121,6 +121,19 @@ def test_long_figure_draws_pearl_dashed_and_theta_dotted_per_benchmark(tmp_path)
     assert all(p.stat().st_size > 0 for p in paths)
 
 
+def test_the_effects_figure_says_when_one_side_has_a_single_seed_instead_of_printing_nan():
+    steps = [0, 10]
+    recs = [fake_record("kshot", "reparam", 1, steps, [1.0, 3.0], [1.0, 2.0]),
+            fake_record("kshot", "reparam", 2, steps, [1.0, 5.0], [1.0, 4.0]),
+            fake_record("kshot", "none", 1, steps, [1.0, 2.0])]
+    df = effects.adaptation_effects(recs, last=1)
+    fig = plots.adaptation_effect_figure(df)
+    texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+    assert not any("nan" in s for s in texts), texts
+    assert any(s.startswith("+2 (no interval: one seed), n = 2 vs 1") for s in texts), texts
+    assert any(s.startswith("+1 [") for s in texts), texts  # θ' − θ has two seeds
+
+
 def test_runs_at_another_step_size_get_their_own_effect_row_and_theta_line():
     steps = [0, 10]
 
