@@ -194,6 +194,7 @@ def default_config():
     delta = 0.005  # δ: soft update rate of the target V̂ (Algorithm 1, line 16)
     critic_updates = _p.get("critic_updates", 8)  # L^Q/L^V steps per iteration
     batch_sequences = _p.get("batch_sequences", 8)  # task sequences per critic batch
+    batch_transitions = _p.get("batch_transitions", 0)  # 0: every slot of them | n: n drawn
     replay_meta_updates = _p.get("replay_meta_updates", 0)  # extra θ steps from D (0: Alg. 1)
     replay_capacity = 2000  # task sequences kept in D
     explore_weight = _p.get("explore_weight", 0.0)  # weight of J^SAC(θ) on the trial states
@@ -204,6 +205,7 @@ def default_config():
     twin_q = _p.get("twin_q", False)  # two critics, their minimum as Q (SAC's clipped double Q)
     max_grad_norm = _p.get("max_grad_norm", 0.0)  # gradient-norm clip for every update (0: none)
     hidden = _p.get("hidden", (256, 256))  # hidden widths of π, Q and V
+    critic_layer_norm = _p.get("critic_layer_norm", False)  # LayerNorm in Q's and V's layers
     context_dim = _p.get("context_dim", 32)  # LSTM size = context size
     embed_dim = _p.get("embed_dim", 32)  # transition embedding size
     encoder_forget_bias = _p.get("encoder_forget_bias", 0.0)  # initial LSTM forget-gate bias

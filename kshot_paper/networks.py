@@ -69,12 +69,15 @@ class ReLU(nn.ReLU):
         return torch.relu(x)
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int) -> nn.Sequential:
-    """A ReLU multilayer perceptron ``in_dim -> hidden... -> out_dim``."""
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int,
+        layer_norm: bool = False) -> nn.Sequential:
+    """A ReLU multilayer perceptron ``in_dim -> hidden... -> out_dim``; with ``layer_norm``,
+    each hidden layer is Linear → LayerNorm → ReLU (as in DroQ's and later critics)."""
     layers: list[nn.Module] = []
     last = in_dim
     for width in hidden:
-        layers += [nn.Linear(last, width), ReLU()]
+        norm = [nn.LayerNorm(width)] if layer_norm else []
+        layers += [nn.Linear(last, width), *norm, ReLU()]
         last = width
     layers.append(nn.Linear(last, out_dim))
     return nn.Sequential(*layers)
@@ -289,9 +292,10 @@ class SquashedGaussianPolicy(nn.Module):
 class QNetwork(nn.Module):
     """Q_ψ(s, a|c): an MLP on [s, a, c] returning ``[...]``."""
 
-    def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256)):
+    def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256),
+                 layer_norm: bool = False):
         super().__init__()
-        self.body = mlp(obs_dim + act_dim + context_dim, hidden, 1)
+        self.body = mlp(obs_dim + act_dim + context_dim, hidden, 1, layer_norm)
 
     def forward(self, obs, act, context) -> torch.Tensor:
         return self.body(torch.cat([obs, act, context], dim=-1)).squeeze(-1)
@@ -310,10 +314,11 @@ class TwinQNetwork(nn.Module):
     critic's errors produces; L^Q (eq. 9) trains each head on the same target (``heads``).
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256)):
+    def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256),
+                 layer_norm: bool = False):
         super().__init__()
-        self.q1 = QNetwork(obs_dim, act_dim, context_dim, hidden)
-        self.q2 = QNetwork(obs_dim, act_dim, context_dim, hidden)
+        self.q1 = QNetwork(obs_dim, act_dim, context_dim, hidden, layer_norm)
+        self.q2 = QNetwork(obs_dim, act_dim, context_dim, hidden, layer_norm)
 
     def heads(self, obs, act, context) -> tuple[torch.Tensor, torch.Tensor]:
         """The critics L^Q (eq. 9) trains: Q_ψ1 and Q_ψ2."""
@@ -326,9 +331,10 @@ class TwinQNetwork(nn.Module):
 class ValueNetwork(nn.Module):
     """V_η(s|c) (and the target V̂_η'): an MLP on [s, c] returning ``[...]``."""
 
-    def __init__(self, obs_dim: int, context_dim: int, hidden=(256, 256)):
+    def __init__(self, obs_dim: int, context_dim: int, hidden=(256, 256),
+                 layer_norm: bool = False):
         super().__init__()
-        self.body = mlp(obs_dim + context_dim, hidden, 1)
+        self.body = mlp(obs_dim + context_dim, hidden, 1, layer_norm)
 
     def forward(self, obs, context) -> torch.Tensor:
         return self.body(torch.cat([obs, context], dim=-1)).squeeze(-1)

@@ -94,6 +94,30 @@ class SequenceReplay:
         out["mask"] = torch.arange(cut)[None] < out["lengths"][:, None]
         return out
 
+    def sample_transitions(self, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """``n`` transitions drawn uniformly, with replacement, from every stored valid one.
+
+        Each comes as a two-slot window ``[n, 2, ·]``: the transition and the slot after it in
+        its sequence (``lengths`` is 1 where it is its sequence's last), which is all that
+        :func:`bootstrap_inputs` needs to find its bootstrap state; ``task`` is ``[n, F]``.
+        Windows make one copy of 2·n slots instead of whole sequences.
+        """
+        if self.size == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        lengths = self.lengths[:self.size]
+        ends = np.cumsum(lengths)
+        flat = rng.integers(0, ends[-1], size=n)
+        seq = np.searchsorted(ends, flat, side="right")
+        t = flat - (ends[seq] - lengths[seq])
+        nxt = np.minimum(t + 1, self.max_len - 1)
+        out = {name: torch.from_numpy(np.stack([getattr(self, name)[seq, t],
+                                                getattr(self, name)[seq, nxt]], axis=1))
+               for name in self.FIELDS}
+        out["task"] = torch.from_numpy(self.task[seq])
+        out["lengths"] = torch.from_numpy(np.minimum(lengths[seq] - t, 2))
+        out["mask"] = torch.arange(2)[None] < out["lengths"][:, None]
+        return out
+
     def nbytes(self) -> int:
         return sum(getattr(self, n).nbytes for n in (*self.FIELDS, "task", "lengths"))
 

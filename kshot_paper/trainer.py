@@ -122,7 +122,7 @@ CONFIG_RULES: dict[str, Rule] = {
                      "batch_sequences", "replay_capacity", "eval_every", "n_eval_tasks",
                      "checkpoint_every", "context_dim", "embed_dim", "torch_threads"),
                     _int_at_least(1)),
-    "replay_meta_updates": _int_at_least(0),
+    **dict.fromkeys(("replay_meta_updates", "batch_transitions"), _int_at_least(0)),
     "max_env_steps": _int_at_least(1, none=True),
     **dict.fromkeys(("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
                      "max_grad_norm", "explore_weight", "reward_scale"), _number_in(0.0)),
@@ -135,7 +135,8 @@ CONFIG_RULES: dict[str, Rule] = {
                    lambda v: isinstance(v, list | tuple) and len(v) > 0
                    and all(_integer(h) and h >= 1 for h in v)),
     **dict.fromkeys(("twin_q", "bootstrap_across_episodes", "finite_horizon", "sequence_clock",
-                     "target_encoder", "eval_deterministic", "progress"), _FLAG),
+                     "target_encoder", "critic_layer_norm", "eval_deterministic",
+                     "progress"), _FLAG),
     "checkpoint_dir": _PATH,
     "resume": _PATH,
     "env_kwargs": Rule("give a dict", lambda v: isinstance(v, dict)),
@@ -272,9 +273,10 @@ class KShotTrainer:
         self.policy = SquashedGaussianPolicy(self.obs_dim, ctx_dim, self.act_dim, low, high,
                                              hidden).to(dev)
         critic = TwinQNetwork if cfg["twin_q"] else QNetwork
-        self.q_net = critic(self.obs_dim, self.act_dim, ctx_dim, hidden).to(dev)
-        self.v_net = ValueNetwork(self.obs_dim, ctx_dim, hidden).to(dev)
-        self.v_target = ValueNetwork(self.obs_dim, ctx_dim, hidden).to(dev)
+        norm = cfg["critic_layer_norm"]
+        self.q_net = critic(self.obs_dim, self.act_dim, ctx_dim, hidden, norm).to(dev)
+        self.v_net = ValueNetwork(self.obs_dim, ctx_dim, hidden, norm).to(dev)
+        self.v_target = ValueNetwork(self.obs_dim, ctx_dim, hidden, norm).to(dev)
         self.v_target.load_state_dict(self.v_net.state_dict())
         self.v_target.requires_grad_(False)
         self.policy_opt = adam(self.policy.parameters(), cfg["policy_lr"])
@@ -516,6 +518,13 @@ class KShotTrainer:
             obs, act, rew, c_t, c_next, boot_obs, not_done, eps = (
                 x[mask] for x in (obs, act, rew, c_t, c_next, boot_obs, not_done, eps))
             mask = None
+        return self.critic_step(obs, act, rew, c_t, c_next, boot_obs, not_done, eps, mask)
+
+    def critic_step(self, obs, act, rew, c_t, c_next, boot_obs, not_done, eps,
+                    mask=None) -> dict[str, float]:
+        """One step of L^Q (eq. 9) for ψ and φ and L^V (eq. 10) for η, then η' (line 16), on
+        transitions of any leading shape (``mask``: which of them count; None: all)."""
+        cfg = self.cfg
         with torch.no_grad():
             v_next = self.v_target(boot_obs, c_next)
         loss_q = sum(objectives.q_loss(q_pred, cfg["reward_scale"] * rew, v_next,
@@ -541,6 +550,72 @@ class KShotTrainer:
         if self.encoder_target is not None:
             soft_update(self.encoder_target, self.encoder, cfg["delta"])
         return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
+
+    def transition_batch(self):
+        """``batch_transitions`` independent transitions for one critic step (a PEARL-style
+        batch, instead of every slot of ``batch_sequences`` whole sequences).
+
+        The oracle's context needs no sequence: the transitions are drawn from the whole of D.
+        With the LSTM context, ``batch_sequences`` sequences are drawn and encoded as in
+        :meth:`replay_batch` (φ gets L^Q's gradient through them), and the transitions are
+        drawn from their valid slots. Returns the critic step's inputs (flat ``[n, ·]``) and
+        the sequences with their contexts (``None, None`` for the oracle), which the adapting
+        methods' replay meta-update still needs whole.
+        """
+        cfg = self.cfg
+        n, across = cfg["batch_transitions"], cfg["bootstrap_across_episodes"]
+        if self.oracle:
+            win = {k: v.to(self.device) for k, v in
+                   self.replay.sample_transitions(n, self.rngs.np).items()}
+            boot_obs, not_done = bootstrap_inputs(win, across, cfg["finite_horizon"])
+            c = win["task"]
+            step = {"obs": win["obs"][:, 0], "act": win["act"][:, 0], "rew": win["rew"][:, 0],
+                    "c_t": c, "c_next": c, "boot_obs": boot_obs[:, 0],
+                    "not_done": not_done[:, 0]}
+            return step, None, None
+        batch, ctx_all = self.replay_batch()
+        boot_obs, not_done = bootstrap_inputs(batch, across, cfg["finite_horizon"])
+        c_next = ctx_all[:, 1:]
+        if self.encoder_target is not None:
+            with torch.no_grad():
+                c_next = self.encoder_target.sequence(batch["obs"], batch["act"], batch["rew"],
+                                                      batch["next_obs"], batch["lengths"])[:, 1:]
+        slots = batch["mask"].nonzero()  # [valid, 2]: (sequence, t)
+        pick = torch.from_numpy(self.rngs.np.integers(0, slots.shape[0], size=n))
+        b, t = slots[pick.to(slots.device)].unbind(1)
+        step = {"obs": batch["obs"][b, t], "act": batch["act"][b, t], "rew": batch["rew"][b, t],
+                "c_t": ctx_all[b, t], "c_next": c_next[b, t], "boot_obs": boot_obs[b, t],
+                "not_done": not_done[b, t]}
+        return step, batch, ctx_all
+
+    def transition_updates(self, meta: bool) -> dict[str, float]:
+        """One critic step on :meth:`transition_batch`, then (``meta``) one θ step: SAC's own
+        policy step J^SAC on the same states for a method that does not adapt (the oracle,
+        context only), the replay meta-update on the whole sequences for one that does."""
+        step, batch, ctx_all = self.transition_batch()
+        eps = torch.randn(step["obs"].shape[0], self.act_dim,
+                          generator=self.rngs.torch).to(self.device)
+        update = self.critic_step(**step, eps=eps)
+        if meta and self.cfg["adaptation"] == "none":
+            update.update(self.transition_policy_update(step["obs"], step["c_t"]))
+        elif meta:
+            update.update(self.replay_meta_update(batch, ctx_all))
+        return update
+
+    def transition_policy_update(self, obs, ctx) -> dict[str, float]:
+        """SAC's policy step on independent transitions: ascend J^SAC(θ) = mean of
+        Q(s, ã) − α log π_θ(ã|s, c) (eq. 6, reparameterized) over them, contexts detached."""
+        eps = torch.randn(obs.shape[0], self.act_dim, generator=self.rngs.torch).to(self.device)
+        objective = adapt_eqs.critic_meta_objective(
+            self.stacked_theta(1), self.policy, self.q_net, obs[None], ctx.detach()[None],
+            eps[None], self.alpha)
+        check_finite(self._at("the policy step (eq. 6)"), objective=objective)
+        self.policy_opt.zero_grad(set_to_none=True)
+        (-objective).backward()
+        self._clip(self.policy.parameters())
+        self.policy_opt.step()
+        check_finite_parameters(self._at("the policy step (eq. 6)"), policy=self.policy)
+        return {"loss/meta_replay": -float(objective.detach())}
 
     def replay_meta_update(self, batch, ctx_all, split: bool = True) -> dict[str, float]:
         """Extra meta-updates from D (an off-policy addition to Algorithm 1, as PEARL trains
@@ -645,10 +720,14 @@ class KShotTrainer:
             for u in range(cfg["critic_updates"]):
                 self.stage = (f"iteration {self.iteration + 1}, critic update {u + 1} of "
                               f"{cfg['critic_updates']}")
-                batch, ctx_all = self.replay_batch()
-                update = self.critic_update(batch, ctx_all)
-                if u < cfg["replay_meta_updates"] and cfg["outer_estimator"] == "critic":
-                    update.update(self.replay_meta_update(batch, ctx_all))
+                meta = u < cfg["replay_meta_updates"] and cfg["outer_estimator"] == "critic"
+                if cfg["batch_transitions"]:
+                    update = self.transition_updates(meta)
+                else:
+                    batch, ctx_all = self.replay_batch()
+                    update = self.critic_update(batch, ctx_all)
+                    if meta:
+                        update.update(self.replay_meta_update(batch, ctx_all))
                 for key, value in update.items():
                     losses.setdefault(key, []).append(value)
             metrics.update({key: float(np.mean(v)) for key, v in losses.items()})

@@ -115,13 +115,14 @@ KIND = {
     **dict.fromkeys(("trials", "horizon", "n_tasks", "n_iterations", "critic_updates",
                      "batch_sequences", "replay_capacity", "eval_every", "n_eval_tasks",
                      "checkpoint_every", "context_dim", "embed_dim", "torch_threads"), "int>=1"),
-    "replay_meta_updates": "int>=0",
+    **dict.fromkeys(("replay_meta_updates", "batch_transitions"), "int>=0"),
     **dict.fromkeys(("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
                      "max_grad_norm", "explore_weight", "reward_scale"), "number>=0"),
     "gamma": "[0,1]", "delta": "[0,1]",
     **dict.fromkeys(("benchmark", "method", "adaptation", "outer_estimator"), "choice"),
     **dict.fromkeys(("first_order", "twin_q", "bootstrap_across_episodes", "finite_horizon",
-                     "sequence_clock", "target_encoder", "eval_deterministic", "progress"),
+                     "sequence_clock", "target_encoder", "critic_layer_norm",
+                     "eval_deterministic", "progress"),
                     "flag"),
 }
 OTHER_BAD = {

@@ -145,3 +145,48 @@ def test_returns_to_go_are_per_episode():
                terminated=torch.zeros(1, 4, dtype=torch.bool), episodes=2, horizon=2)
     assert ph.returns_to_go().tolist() == [[3.0, 2.0, 7.0, 4.0]]
     assert ph.episode_returns().tolist() == [[3.0, 7.0]]
+
+
+def _filled_replay(limits=(0.2, None, 0.5)):
+    enc = ContextEncoder(2, 1, context_dim=3, embed_dim=3)
+    phase, _, _ = _phase([LineEnv(limit=x) for x in limits], enc, episodes=3, horizon=5)
+    replay = SequenceReplay(8, phase.obs.shape[1], 2, 1, 1)
+    replay.add(concat_phases(phase), np.arange(len(limits), dtype=np.float32)[:, None])
+    return replay
+
+
+def test_sampled_transitions_are_uniform_over_every_valid_transition():
+    """Each stored transition is equally likely, whatever its sequence's length: a sequence is
+    drawn in proportion to its valid transitions, and no padding slot is ever drawn."""
+    replay = _filled_replay()
+    lengths = replay.lengths[:replay.size]
+    assert len(set(lengths.tolist())) > 1  # early terminations: unequal lengths
+    win = replay.sample_transitions(60_000, np.random.default_rng(0))
+    seq = win["task"][:, 0].long().numpy()  # task features 0, 1, 2 name the sequence
+    share = np.bincount(seq, minlength=3) / len(seq)
+    np.testing.assert_allclose(share, lengths / lengths.sum(), atol=0.01)
+    stored = {(s, tuple(replay.obs[s, t])) for s in range(3) for t in range(lengths[s])}
+    drawn = {(s, tuple(o)) for s, o in zip(seq[:2000], win["obs"][:2000, 0].numpy(),
+                                           strict=True)}
+    assert drawn <= stored
+
+
+def test_transition_windows_bootstrap_as_their_whole_sequence_does():
+    """The two-slot window of a drawn transition gives the same bootstrap state and not-done
+    flag as bootstrap_inputs over its whole stored sequence, across episode ends, at an Ant-like
+    termination and at the sequence's last slot, with and without finite_horizon."""
+    replay = _filled_replay()
+    n = replay.size
+    whole = {k: torch.from_numpy(getattr(replay, k)[:n]) for k in replay.FIELDS}
+    whole["lengths"] = torch.from_numpy(replay.lengths[:n])
+    win = replay.sample_transitions(500, np.random.default_rng(1))
+    seq = win["task"][:, 0].long()
+    t = torch.tensor([int(np.flatnonzero((replay.obs[s] == o.numpy()).all(1))[0])
+                      for s, o in zip(seq.tolist(), win["obs"][:, 0], strict=True)])
+    assert (win["lengths"] == 1).any() and (win["lengths"] == 2).any()
+    for across in (True, False):
+        for finite in (True, False):
+            b_all, d_all = bootstrap_inputs(whole, across, finite)
+            b_win, d_win = bootstrap_inputs(win, across, finite)
+            torch.testing.assert_close(b_win[:, 0], b_all[seq, t])
+            torch.testing.assert_close(d_win[:, 0], d_all[seq, t])

@@ -540,3 +540,78 @@ def test_a_checkpoint_resumes_under_another_device_setting(tmp_path, monkeypatch
                   resume=str(tmp_path))
     assert resumed.info["resumed_from"]["iteration"] == 1
     assert resumed.info["final_eval"] == full.info["final_eval"]
+
+
+@pytest.mark.parametrize("named,updates", [
+    (("oracle",), {}), ((), {"adaptation": "none"}), ((), {}), ((), {"critic_layer_norm": True}),
+])
+def test_transition_batches_train_every_method_through_the_same_loop(named, updates):
+    """``batch_transitions`` on Ant (sequences of unequal length): each method completes."""
+    r = run("ant_dir", "smoke", *named, batch_transitions=16, replay_meta_updates=1, **updates)
+    assert r.status == "COMPLETED" and r.result == r.info["final_eval"]["test/return"]
+
+
+def test_oracle_transition_batch_is_eq9_on_independent_transitions_with_the_task_as_context():
+    from kshot_paper import objectives
+
+    tr = KShotTrainer(_smoke_cfg("ant_dir", method="oracle", adaptation="none",
+                                 batch_transitions=40, twin_q=True, target_encoder=False))
+    tr.iterate()
+    step, batch, ctx_all = tr.transition_batch()
+    assert batch is None and ctx_all is None
+    assert step["obs"].shape == (40, tr.obs_dim) and step["c_t"].shape == (40, tr.task_dim)
+    stored = {tuple(f) for f in tr.replay.task[:len(tr.replay)]}
+    assert {tuple(c.tolist()) for c in step["c_t"]} <= stored
+    torch.testing.assert_close(step["c_t"], step["c_next"])
+    with torch.no_grad():
+        v_next = tr.v_target(step["boot_obs"], step["c_next"])
+        expected = sum(float(objectives.q_loss(q, tr.cfg["reward_scale"] * step["rew"], v_next,
+                                               tr.cfg["gamma"], step["not_done"]))
+                       for q in tr.q_net.heads(step["obs"], step["act"], step["c_t"]))
+    out = tr.critic_step(**step, eps=torch.zeros(40, tr.act_dim))
+    assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_lstm_transition_batch_draws_valid_slots_and_trains_the_encoder_through_them():
+    tr = KShotTrainer(_smoke_cfg("ant_dir", batch_transitions=30))
+    tr.iterate()
+    step, batch, ctx_all = tr.transition_batch()
+    valid_ctx = ctx_all[:, :-1][batch["mask"]].detach()
+    for c in step["c_t"].detach():  # every drawn context is one of a valid slot
+        assert torch.isclose(valid_ctx, c).all(1).any()
+    before = copy.deepcopy(tr.encoder.state_dict())
+    tr.critic_step(**step, eps=torch.zeros(30, tr.act_dim))
+    assert any(not torch.equal(v, tr.encoder.state_dict()[k]) for k, v in before.items())
+
+
+def test_transition_policy_step_ascends_the_soft_value_of_eq6_and_leaves_the_critic():
+    tr = KShotTrainer(_smoke_cfg("cheetah_dir", method="oracle", adaptation="none",
+                                 batch_transitions=25, max_grad_norm=0.0))
+    tr.iterate()
+    step, _, _ = tr.transition_batch()
+    g_state = tr.rngs.torch.get_state()
+    eps = torch.randn(25, tr.act_dim, generator=tr.rngs.torch)
+    tr.rngs.torch.set_state(g_state)
+    with torch.no_grad():
+        a, log_prob, _ = tr.policy(step["obs"], step["c_t"], eps)
+        expected = float((tr.q_net(step["obs"], a, step["c_t"]) - tr.alpha * log_prob).mean())
+    q_before = copy.deepcopy(tr.q_net.state_dict())
+    theta = {k: v.detach().clone() for k, v in tr.policy.named_parameters()}
+    out = tr.transition_policy_update(step["obs"], step["c_t"])
+    assert -out["loss/meta_replay"] == pytest.approx(expected, rel=1e-5)
+    assert all(torch.equal(v, tr.q_net.state_dict()[k]) for k, v in q_before.items())
+    assert any(not torch.equal(v, theta[k]) for k, v in tr.policy.named_parameters())
+
+
+def test_critic_layer_norm_normalises_each_hidden_layer_of_q_and_v_only():
+    tr = KShotTrainer(_smoke_cfg("cheetah_dir", critic_layer_norm=True))
+    for net in (tr.q_net, tr.v_net, tr.v_target):
+        norms = [m for m in net.modules() if isinstance(m, torch.nn.LayerNorm)]
+        assert len(norms) == len(tr.cfg["hidden"]) * (2 if net is tr.q_net and
+                                                      tr.cfg["twin_q"] else 1)
+    assert not [m for m in tr.policy.modules() if isinstance(m, torch.nn.LayerNorm)]
+    body = tr.v_net.body
+    x = torch.randn(64, body[0].in_features) * 5 + 3
+    h = body[1](body[0](x))  # Linear then LayerNorm: each row has mean 0, variance 1
+    torch.testing.assert_close(h.mean(-1), torch.zeros(64), atol=1e-5, rtol=0)
+    torch.testing.assert_close(h.var(-1, unbiased=False), torch.ones(64), atol=1e-3, rtol=0)
