@@ -1,0 +1,75 @@
+"""The learner check's reference: the task in the observation, evaluations as the trainer's."""
+
+import numpy as np
+import pytest
+
+from kshot_paper.envs.tasks import make_env, meta_split
+from kshot_paper.learner_check import TaskInObservation, check_reference_config, evaluate, ex
+
+
+def _wrapped(benchmark="cheetah_dir", split=0):
+    return TaskInObservation(make_env(benchmark, disable_env_checker=True),
+                             meta_split(benchmark)[split])
+
+
+def test_the_observation_ends_with_the_features_of_the_task_that_sets_the_reward():
+    env = _wrapped()
+    assert env.observation_space.shape == (20 + env.unwrapped.task_feature_dim,)
+    seen = set()
+    obs, _ = env.reset(seed=3)
+    for _ in range(40):
+        task = env.unwrapped.task
+        np.testing.assert_array_equal(obs[20:], env.unwrapped.task_features(task))
+        a = env.action_space.sample()
+        _, r, _, _, info = env.step(a)
+        # cheetah_dir's reward is d·v_x − 0.05‖a‖²: the appended d is the one rewarded
+        assert r == pytest.approx(task["direction"] * info["x_velocity"]
+                                  - 0.05 * float(np.sum(np.square(a))), rel=1e-6, abs=1e-9)
+        seen.add(task["direction"])
+        obs, _ = env.reset()
+    assert seen == {-1, 1}  # both training tasks are drawn
+
+
+def test_a_given_task_is_kept_and_a_seed_repeats_the_draws():
+    env = _wrapped()
+    obs, _ = env.reset(seed=1, options={"task": {"direction": -1}})
+    assert env.unwrapped.task == {"direction": -1} and obs[-1] == -1
+    draws = []
+    for _ in range(2):
+        env.reset(seed=11)
+        draws.append([env.reset()[0][-1] for _ in range(12)])
+    assert draws[0] == draws[1]
+
+
+def test_evaluation_cycles_over_the_test_tasks_deterministically():
+    env = _wrapped(split=1)
+    still = np.zeros(env.action_space.shape)
+    # standing still earns 0 on both directions but the reset noise: the mean is tiny
+    value = evaluate(lambda obs: still, env, meta_split("cheetah_dir")[1], 4,
+                     np.random.default_rng(0))
+    assert abs(value) < 5
+    again = evaluate(lambda obs: still, env, meta_split("cheetah_dir")[1], 4,
+                     np.random.default_rng(0))
+    assert value == again
+    tasks_seen = []
+    evaluate(lambda obs: (tasks_seen.append(obs[-1]), still)[1], env,
+             meta_split("cheetah_dir")[1], 4, np.random.default_rng(0))
+    # 200 steps per episode, tasks in the meta-test order, cycling
+    assert [tasks_seen[i * 200] for i in range(4)] == [-1, 1, -1, 1]
+
+
+@pytest.mark.parametrize("key,value", [("benchmark", "nav2d"), ("algo", "td3"),
+                                       ("env_steps", 0), ("seed", -1), ("eval_every", True)])
+def test_a_bad_reference_config_is_refused_naming_key_and_value(key, value):
+    cfg = {"benchmark": "cheetah_dir", "algo": "sac", "seed": 1, "env_steps": 10,
+           "eval_every": 5, "n_eval_tasks": 2, "torch_threads": 1, key: value}
+    with pytest.raises(ValueError, match=f"{key}={value!r}"):
+        check_reference_config(cfg)
+
+
+def test_a_short_reference_run_logs_test_returns_against_env_steps():
+    r = ex.run(config_updates={"env_steps": 240, "eval_every": 120, "n_eval_tasks": 2},
+               options={"--loglevel": "ERROR", "--capture": "sys"})
+    assert r.status == "COMPLETED"
+    assert r.info["env_steps"] == 240 and r.info["final_eval"]["test/return"] == r.result
+    assert r.info["library"].startswith("stable-baselines3 ")
