@@ -192,10 +192,11 @@ def reference_name(algo: str, seed: int) -> str:
     return f"sb3_{algo}_seed{seed}"
 
 
-def run_references(benchmark: str, seeds: int, algo: str = "sac", store: Path | None = None,
+def run_references(benchmark: str, seeds, algo: str = "sac", store: Path | None = None,
                    publish_dir: Path | None = None, env_steps: int = 100_000) -> list[Path]:
-    """Train the reference for seeds 1..``seeds`` unless a COMPLETED record of it is already in
-    ``publish_dir``; each completed run is published there at once. Returns the records."""
+    """Train the reference for each of ``seeds`` (an int n: seeds 1..n) unless a COMPLETED
+    record of it is already in ``publish_dir``; each completed run is published there at once.
+    Returns the records."""
     from kshot_paper.records import load_record, publish
 
     store = Path(store or Path("runs") / "probes" / "learner" / benchmark)
@@ -203,7 +204,7 @@ def run_references(benchmark: str, seeds: int, algo: str = "sac", store: Path | 
     check_reference_config({"benchmark": benchmark, "algo": algo, "env_steps": env_steps,
                             "eval_every": 1, "n_eval_tasks": 1, "torch_threads": 1, "seed": 1})
     done = []
-    for seed in range(1, seeds + 1):
+    for seed in (range(1, seeds + 1) if isinstance(seeds, int) else seeds):
         dest = publish_dir / reference_name(algo, seed)
         if (dest / "run.json").exists() and load_record(dest).status == "COMPLETED":
             print(f"{dest}: COMPLETED record committed, skipped")
@@ -227,13 +228,16 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="command", required=True)
     ref = sub.add_parser("reference", help="train the maintained SAC reference")
     ref.add_argument("--benchmark", required=True, choices=list(MUJOCO))
-    ref.add_argument("--seeds", type=int, default=2)
+    ref.add_argument("--seeds", type=int, default=2, help="seeds 1..SEEDS (default 2)")
+    ref.add_argument("--seed", type=int, action="append",
+                     help="train only this seed (repeatable); overrides --seeds")
     ref.add_argument("--algo", default="sac", choices=list(ALGOS))
     ref.add_argument("--env-steps", type=int, default=100_000)
     ref.add_argument("--publish-dir", type=Path)
     args = ap.parse_args(argv)
     if args.command == "reference":
-        run_references(args.benchmark, args.seeds, args.algo, publish_dir=args.publish_dir,
+        run_references(args.benchmark, args.seed or args.seeds, args.algo,
+                       publish_dir=args.publish_dir,
                        env_steps=args.env_steps)
     return 0
 

@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 from sacred.observers import FileStorageObserver
@@ -116,6 +117,7 @@ def _train(cfg: dict, run) -> float:
         remove_stale_temps(Path(cfg["resume"]).parent if Path(cfg["resume"]).is_file()
                            else cfg["resume"])
     run.info["code"] = code_version()
+    cpu_start = time.process_time()
     log = MetricLog(run)
     if resume_state is not None:
         trainer.load_state_dict(resume_state["trainer"])
@@ -152,6 +154,8 @@ def _train(cfg: dict, run) -> float:
     run.info["final_eval"] = last_eval
     run.info["env_steps"] = trainer.env_steps
     run.info["adaptation_steps_per_task"] = cfg["trials"] * cfg["horizon"]
+    # this process's CPU time (a resumed run's earlier processes are not counted)
+    run.info["cpu_minutes"] = (time.process_time() - cpu_start) / 60
     _save_trajectories(run, ckpt_dir, trajectories)
     return float(last_eval["test/return"])
 

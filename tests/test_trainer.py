@@ -39,6 +39,7 @@ def test_each_benchmark_runs_at_smoke_with_the_k_shot_budget(bench):
     else:
         assert steps == cfg["n_iterations"] * per_iter
     assert r.info["adaptation_steps_per_task"] == cfg["trials"] * cfg["horizon"]
+    assert 0 < r.info["cpu_minutes"] < 5  # this process's CPU time, for cost tables
     assert set(r.info["final_eval"]) >= {"test/return", "test/return_unadapted", "trial/return_1"}
 
 
