@@ -206,6 +206,7 @@ def default_config():
     max_grad_norm = _p.get("max_grad_norm", 0.0)  # gradient-norm clip for every update (0: none)
     hidden = _p.get("hidden", (256, 256))  # hidden widths of π, Q and V
     critic_layer_norm = _p.get("critic_layer_norm", False)  # LayerNorm in Q's and V's layers
+    critic_dropout = _p.get("critic_dropout", 0.0)  # dropout rate in Q's and V's layers (DroQ)
     context_dim = _p.get("context_dim", 32)  # LSTM size = context size
     embed_dim = _p.get("embed_dim", 32)  # transition embedding size
     encoder_forget_bias = _p.get("encoder_forget_bias", 0.0)  # initial LSTM forget-gate bias

@@ -20,6 +20,7 @@ module, whose runs are kept under ``records/probes/learner/``. Command line::
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -222,6 +223,197 @@ def run_references(benchmark: str, seeds, algo: str = "sac", store: Path | None 
     return done
 
 
+# -- the probe ladder: its table and figure, from the records ---------------------------------
+
+PEARL_LOGS = Path(__file__).with_name("data") / "pearl_paper_logs.csv"
+LADDER_BUDGETS = (50_000, 100_000)
+#: config keys that say where and how a run ran, not what it learned with
+_NOT_LEARNING = {"seed", "max_env_steps", "n_iterations", "progress", "checkpoint_dir",
+                 "resume", "device", "torch_threads"}
+_SHORT = {"batch_transitions": "transitions", "critic_updates": "critic steps/it",
+          "replay_meta_updates": "θ steps/it", "hidden": "hidden",
+          "critic_layer_norm": "LayerNorm", "policy_lr": "θ lr", "critic_lr": "critic lr",
+          "encoder_lr": "φ lr"}
+
+
+def pearl_mean(benchmark: str, budget: float, path: Path = PEARL_LOGS) -> tuple[float, int]:
+    """PEARL's own 5-seed mean at ``budget`` env steps (each seed's log interpolated), and n."""
+    import pandas as pd
+
+    from kshot_paper.budgets import at_steps
+
+    df = pd.read_csv(path)
+    df = df[(df.method == "pearl") & (df.benchmark == benchmark)]
+    vals = [at_steps(g.env_steps, g["return"], budget)
+            for _, g in df.sort_values("env_steps").groupby("run")]
+    vals = [v for v in vals if np.isfinite(v)]
+    return (float(np.mean(vals)) if vals else float("nan")), len(vals)
+
+
+def rung_key(rec, base: dict) -> tuple:
+    """What a learner run changes from ``base`` (the long preset's oracle), as sorted
+    ``(key, value)`` pairs; a reference run is ``(("reference", algo),)``."""
+    cfg = rec.config
+    if "algo" in cfg:
+        return (("reference", cfg["algo"]),)
+    diff = [(k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(cfg.items())
+            if k not in _NOT_LEARNING and base.get(k) != v]
+    return tuple(diff)
+
+
+def rung_label(key: tuple) -> str:
+    if key and key[0][0] == "reference":
+        return {"sac": "stable-baselines3 SAC (defaults)",
+                "crossq": "sb3-contrib CrossQ (defaults)"}[key[0][1]]
+    if not key:
+        return "long preset (2 whole sequences, 1/12)"
+    return ", ".join(f"{_SHORT.get(k, k)} {'×'.join(map(str, v)) if isinstance(v, tuple) else v}"
+                     for k, v in key)
+
+
+def _per_100k(rec) -> tuple[float, str]:
+    """Minutes per 100 k env steps: CPU minutes where the record has them, else wall."""
+    from datetime import datetime
+
+    steps = rec.info.get("env_steps") or float("nan")
+    if "cpu_minutes" in rec.info:
+        return rec.info["cpu_minutes"] * 1e5 / steps, "cpu"
+    run = json.loads((rec.path / "run.json").read_text())
+    wall = (datetime.fromisoformat(run["stop_time"])
+            - datetime.fromisoformat(run["start_time"])).total_seconds() / 60
+    return wall * 1e5 / steps, "wall"
+
+
+def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("records/long"),
+           method: str = "oracle"):
+    """One row per rung of ``benchmark``'s learner ladder: the long preset's own ``method``
+    runs (their first 100 k env steps), every probe under ``probes/<benchmark>`` and the
+    references; returns at the ladder's budgets (mean over seeds, per seed), cost, and the
+    rung's gradient steps per env step and transitions per step."""
+    import pandas as pd
+
+    from kshot_paper.budgets import at_steps
+    from kshot_paper.config import resolved_config
+    from kshot_paper.records import load_records
+
+    named = [benchmark, "long"] + ([method] if method in ("oracle", "random") else [])
+    base = resolved_config(named, {"adaptation": "none"} if method == "none" else {})
+    match = {"method": "oracle" if method == "oracle" else "kshot"}
+    recs = [r for r in load_records(Path(long_records) / benchmark, **match)
+            if r.config.get("adaptation") == base["adaptation"]]
+    recs += [r for r in load_records(Path(probes) / benchmark)
+             if "algo" in r.config or (r.config.get("method") == match["method"]
+                                       and r.config.get("adaptation") == base["adaptation"])]
+    groups: dict[tuple, list] = {}
+    for rec in recs:
+        groups.setdefault(rung_key(rec, base), []).append(rec)
+    rows = []
+    for key, rs in groups.items():
+        cfg = rs[0].config
+        per_step = cfg.get("n_tasks", 1) * (cfg.get("trials", 0) + 1) * cfg.get("horizon", 1)
+        row = {"rung": rung_label(key), "seeds": len(rs)}
+        for b in LADDER_BUDGETS:
+            vals = [at_steps(r.metric("test/return").step, r.metric("test/return").value, b)
+                    for r in rs]
+            row[f"{b // 1000} k"] = float(np.mean(vals))
+            row[f"{b // 1000} k per seed"] = vals
+        costs = [_per_100k(r) for r in rs]
+        row["min per 100 k"] = float(np.mean([c for c, _ in costs]))
+        row["clock"] = "/".join(sorted({k for _, k in costs}))
+        if "algo" in cfg:
+            row["steps per env step"], row["transitions per step"] = 1.0, 256
+        else:
+            row["steps per env step"] = cfg["critic_updates"] / per_step
+            seq_len = (cfg["trials"] + 1) * cfg["horizon"]
+            row["transitions per step"] = (cfg.get("batch_transitions") or
+                                           cfg["batch_sequences"] * seq_len)
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    return df.sort_values("100 k").reset_index(drop=True) if len(df) else df
+
+
+def _num(v: float) -> str:
+    return f"{v:.0f}".replace("-", "−") if np.isfinite(v) else "—"
+
+
+def ladder_markdown(benchmark: str, **kw) -> str:
+    """The ladder as the docs' markdown table, PEARL's own 5-seed mean as its last row."""
+    df = ladder(benchmark, **kw)
+    lines = ["| rung | seeds | 50 k | 100 k (per seed) | gradient steps per env step | "
+             "transitions per gradient step | minutes per 100 k env steps |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in df.to_dict("records"):
+        per_seed = ", ".join(_num(v) for v in r["100 k per seed"])
+        lines.append(f"| {r['rung']} | {r['seeds']} | {_num(r['50 k'])} | {_num(r['100 k'])} "
+                     f"({per_seed}) | {r['steps per env step']:.3g} | "
+                     f"{r['transitions per step']} | {r['min per 100 k']:.1f} ({r['clock']}) |")
+    (p50, n), (p100, _) = (pearl_mean(benchmark, b) for b in LADDER_BUDGETS)
+    lines.append(f"| PEARL's own logs (infers the task) | {n} | {_num(p50)} | {_num(p100)} | "
+                 "| | |")
+    return "\n".join(lines)
+
+
+def _rung_curves(recs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The k-th evaluations of the seeds at their mean env steps: x, mean, min, max."""
+    series = [r.metric("test/return") for r in recs]
+    k = min(len(m) for m in series)
+    steps = np.mean([m.step.to_numpy()[:k] for m in series], axis=0)
+    vals = np.array([m.value.to_numpy()[:k] for m in series])
+    return steps, vals.mean(0), vals.min(0), vals.max(0)
+
+
+def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
+                  long_records: Path = Path("records/long"), figures_dir="figures"):
+    """``figures/learner_check.png``: per benchmark, every rung's mean test return over its
+    seeds (band: the seeds' range, n in the legend), the reference dashed, PEARL's own 5-seed
+    mean ± std as a grey band, over the first 100 k env steps."""
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from kshot_paper.config import resolved_config
+    from kshot_paper.plots import save
+    from kshot_paper.records import load_records
+
+    fig, axes = plt.subplots(1, len(benchmarks), figsize=(6.4 * len(benchmarks), 4.6),
+                             squeeze=False)
+    logs = pd.read_csv(PEARL_LOGS)
+    for ax, bench in zip(axes[0], benchmarks, strict=True):
+        base = resolved_config([bench, "long", "oracle"])
+        recs = [r for r in load_records(Path(long_records) / bench, method="oracle")]
+        recs += [r for r in load_records(Path(probes) / bench)
+                 if "algo" in r.config or r.config.get("method") == "oracle"]
+        groups: dict[tuple, list] = {}
+        for rec in recs:
+            groups.setdefault(rung_key(rec, base), []).append(rec)
+        colours = iter(plt.get_cmap("tab10").colors)
+        for key in sorted(groups, key=lambda k: (k[:1] == (("reference", "sac"),), k)):
+            x, mean, lo, hi = _rung_curves(groups[key])
+            keep = x <= 101_000
+            ref = key and key[0][0] == "reference"
+            colour = "black" if ref else next(colours)
+            ax.plot(x[keep], mean[keep], "--" if ref else "-", color=colour, marker="o",
+                    markersize=3, label=f"{rung_label(key)} (n = {len(groups[key])})")
+            if len(groups[key]) > 1:
+                ax.fill_between(x[keep], lo[keep], hi[keep], color=colour, alpha=0.12)
+        pearl = logs[(logs.method == "pearl") & (logs.benchmark == bench)]
+        grid = np.linspace(pearl.env_steps.min(), 100_000, 40)
+        runs = [np.interp(grid, g.sort_values("env_steps").env_steps,
+                          g.sort_values("env_steps")["return"]) for _, g in pearl.groupby("run")]
+        m, sd = np.mean(runs, 0), np.std(runs, 0, ddof=1)
+        ax.plot(grid, m, color="grey", lw=2, label=f"PEARL's own logs, infers the task "
+                f"(mean ± std, n = {len(runs)})")
+        ax.fill_between(grid, m - sd, m + sd, color="grey", alpha=0.2)
+        ax.set_title(f"{bench}: learners told the task")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("test return (6 deterministic episodes)")
+        ax.set_xlim(0, 102_000)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    paths = save(fig, "learner_check", figures_dir)
+    plt.close(fig)
+    return paths
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m kshot_paper.learner_check",
                                  description=__doc__.split("\n\n")[0])
@@ -234,7 +426,17 @@ def main(argv: list[str] | None = None) -> int:
     ref.add_argument("--algo", default="sac", choices=list(ALGOS))
     ref.add_argument("--env-steps", type=int, default=100_000)
     ref.add_argument("--publish-dir", type=Path)
+    tab = sub.add_parser("table", help="print the probe ladder's markdown table")
+    tab.add_argument("--benchmark", default="cheetah_dir", choices=list(MUJOCO))
+    tab.add_argument("--method", default="oracle", choices=["oracle", "kshot", "none"])
+    fig = sub.add_parser("figure", help="draw figures/learner_check.png from the records")
+    fig.add_argument("--benchmarks", nargs="+", default=["cheetah_dir", "ant_dir"],
+                     choices=list(MUJOCO))
     args = ap.parse_args(argv)
+    if args.command == "table":
+        print(ladder_markdown(args.benchmark, method=args.method))
+    elif args.command == "figure":
+        print("\n".join(map(str, ladder_figure(tuple(args.benchmarks)))))
     if args.command == "reference":
         run_references(args.benchmark, args.seed or args.seeds, args.algo,
                        publish_dir=args.publish_dir,

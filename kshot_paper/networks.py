@@ -69,15 +69,17 @@ class ReLU(nn.ReLU):
         return torch.relu(x)
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int,
-        layer_norm: bool = False) -> nn.Sequential:
-    """A ReLU multilayer perceptron ``in_dim -> hidden... -> out_dim``; with ``layer_norm``,
-    each hidden layer is Linear → LayerNorm → ReLU (as in DroQ's and later critics)."""
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, layer_norm: bool = False,
+        dropout: float = 0.0) -> nn.Sequential:
+    """A ReLU multilayer perceptron ``in_dim -> hidden... -> out_dim``; each hidden layer is
+    Linear → [Dropout(``dropout``)] → [LayerNorm (``layer_norm``)] → ReLU, the order of DroQ's
+    critics (Hiraoka et al., 2022)."""
     layers: list[nn.Module] = []
     last = in_dim
     for width in hidden:
-        norm = [nn.LayerNorm(width)] if layer_norm else []
-        layers += [nn.Linear(last, width), *norm, ReLU()]
+        extra = [nn.Dropout(dropout)] if dropout > 0 else []
+        extra += [nn.LayerNorm(width)] if layer_norm else []
+        layers += [nn.Linear(last, width), *extra, ReLU()]
         last = width
     layers.append(nn.Linear(last, out_dim))
     return nn.Sequential(*layers)
@@ -293,9 +295,9 @@ class QNetwork(nn.Module):
     """Q_ψ(s, a|c): an MLP on [s, a, c] returning ``[...]``."""
 
     def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256),
-                 layer_norm: bool = False):
+                 layer_norm: bool = False, dropout: float = 0.0):
         super().__init__()
-        self.body = mlp(obs_dim + act_dim + context_dim, hidden, 1, layer_norm)
+        self.body = mlp(obs_dim + act_dim + context_dim, hidden, 1, layer_norm, dropout)
 
     def forward(self, obs, act, context) -> torch.Tensor:
         return self.body(torch.cat([obs, act, context], dim=-1)).squeeze(-1)
@@ -315,10 +317,10 @@ class TwinQNetwork(nn.Module):
     """
 
     def __init__(self, obs_dim: int, act_dim: int, context_dim: int, hidden=(256, 256),
-                 layer_norm: bool = False):
+                 layer_norm: bool = False, dropout: float = 0.0):
         super().__init__()
-        self.q1 = QNetwork(obs_dim, act_dim, context_dim, hidden, layer_norm)
-        self.q2 = QNetwork(obs_dim, act_dim, context_dim, hidden, layer_norm)
+        self.q1 = QNetwork(obs_dim, act_dim, context_dim, hidden, layer_norm, dropout)
+        self.q2 = QNetwork(obs_dim, act_dim, context_dim, hidden, layer_norm, dropout)
 
     def heads(self, obs, act, context) -> tuple[torch.Tensor, torch.Tensor]:
         """The critics L^Q (eq. 9) trains: Q_ψ1 and Q_ψ2."""
@@ -332,9 +334,9 @@ class ValueNetwork(nn.Module):
     """V_η(s|c) (and the target V̂_η'): an MLP on [s, c] returning ``[...]``."""
 
     def __init__(self, obs_dim: int, context_dim: int, hidden=(256, 256),
-                 layer_norm: bool = False):
+                 layer_norm: bool = False, dropout: float = 0.0):
         super().__init__()
-        self.body = mlp(obs_dim + context_dim, hidden, 1, layer_norm)
+        self.body = mlp(obs_dim + context_dim, hidden, 1, layer_norm, dropout)
 
     def forward(self, obs, context) -> torch.Tensor:
         return self.body(torch.cat([obs, context], dim=-1)).squeeze(-1)

@@ -127,6 +127,7 @@ CONFIG_RULES: dict[str, Rule] = {
     **dict.fromkeys(("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
                      "max_grad_norm", "explore_weight", "reward_scale"), _number_in(0.0)),
     "gamma": _number_in(0.0, 1.0),
+    "critic_dropout": _number_in(0.0, 0.9),
     "delta": _number_in(0.0, 1.0),
     "target_entropy": Rule("give a finite number (entropy per action dimension on the "
                            "[-1, 1] box) or None", lambda v: v is None or _number(v)),
@@ -273,10 +274,10 @@ class KShotTrainer:
         self.policy = SquashedGaussianPolicy(self.obs_dim, ctx_dim, self.act_dim, low, high,
                                              hidden).to(dev)
         critic = TwinQNetwork if cfg["twin_q"] else QNetwork
-        norm = cfg["critic_layer_norm"]
-        self.q_net = critic(self.obs_dim, self.act_dim, ctx_dim, hidden, norm).to(dev)
-        self.v_net = ValueNetwork(self.obs_dim, ctx_dim, hidden, norm).to(dev)
-        self.v_target = ValueNetwork(self.obs_dim, ctx_dim, hidden, norm).to(dev)
+        norm = (cfg["critic_layer_norm"], cfg["critic_dropout"])  # DroQ-style critics
+        self.q_net = critic(self.obs_dim, self.act_dim, ctx_dim, hidden, *norm).to(dev)
+        self.v_net = ValueNetwork(self.obs_dim, ctx_dim, hidden, *norm).to(dev)
+        self.v_target = ValueNetwork(self.obs_dim, ctx_dim, hidden, *norm).to(dev)
         self.v_target.load_state_dict(self.v_net.state_dict())
         self.v_target.requires_grad_(False)
         self.policy_opt = adam(self.policy.parameters(), cfg["policy_lr"])

@@ -118,7 +118,7 @@ KIND = {
     **dict.fromkeys(("replay_meta_updates", "batch_transitions"), "int>=0"),
     **dict.fromkeys(("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
                      "max_grad_norm", "explore_weight", "reward_scale"), "number>=0"),
-    "gamma": "[0,1]", "delta": "[0,1]",
+    "gamma": "[0,1]", "delta": "[0,1]", "critic_dropout": "[0,1]",
     **dict.fromkeys(("benchmark", "method", "adaptation", "outer_estimator"), "choice"),
     **dict.fromkeys(("first_order", "twin_q", "bootstrap_across_episodes", "finite_horizon",
                      "sequence_clock", "target_encoder", "critic_layer_norm",

@@ -73,3 +73,30 @@ def test_a_short_reference_run_logs_test_returns_against_env_steps():
     assert r.status == "COMPLETED"
     assert r.info["env_steps"] == 240 and r.info["final_eval"]["test/return"] == r.result
     assert r.info["library"].startswith("stable-baselines3 ")
+
+
+def test_pearl_mean_is_the_mean_of_its_five_seeds_interpolated():
+    from kshot_paper.learner_check import pearl_mean
+
+    value, n = pearl_mean("cheetah_dir", 100_000)
+    assert n == 5 and value == pytest.approx(565, abs=1)  # the anchors' README: 565 ± 26
+    assert pearl_mean("ant_dir", 100_000)[0] == pytest.approx(184, abs=1)
+
+
+def test_a_rung_is_named_by_what_it_changes_from_the_long_preset(tmp_path):
+    from types import SimpleNamespace
+
+    from kshot_paper.config import resolved_config
+    from kshot_paper.learner_check import rung_key, rung_label
+
+    base = resolved_config(["cheetah_dir", "long", "oracle"])
+    same = SimpleNamespace(config={**base, "seed": 7, "max_env_steps": 100_000})
+    assert rung_key(same, base) == () and rung_label(()).startswith("long preset")
+    probe = SimpleNamespace(config={**base, "batch_transitions": 256, "critic_updates": 1200,
+                                    "hidden": [300, 300, 300]})
+    key = rung_key(probe, base)
+    assert key == (("batch_transitions", 256), ("critic_updates", 1200),
+                   ("hidden", (300, 300, 300)))
+    assert rung_label(key) == "transitions 256, critic steps/it 1200, hidden 300×300×300"
+    ref = SimpleNamespace(config={"algo": "sac", "benchmark": "cheetah_dir"})
+    assert rung_label(rung_key(ref, base)) == "stable-baselines3 SAC (defaults)"

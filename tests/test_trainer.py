@@ -616,3 +616,20 @@ def test_critic_layer_norm_normalises_each_hidden_layer_of_q_and_v_only():
     h = body[1](body[0](x))  # Linear then LayerNorm: each row has mean 0, variance 1
     torch.testing.assert_close(h.mean(-1), torch.zeros(64), atol=1e-5, rtol=0)
     torch.testing.assert_close(h.var(-1, unbiased=False), torch.ones(64), atol=1e-3, rtol=0)
+
+
+def test_droq_style_critics_drop_units_in_every_update_and_train():
+    """critic_dropout puts Dropout before each LayerNorm of Q and V (DroQ's order); in the
+    updates they are in training mode, so two evaluations of Q on one batch differ."""
+    tr = KShotTrainer(_smoke_cfg("cheetah_dir", critic_layer_norm=True, critic_dropout=0.1))
+    for net in (tr.q_net, tr.v_net):
+        kinds = [type(m).__name__ for m in net.modules()
+                 if isinstance(m, torch.nn.Dropout | torch.nn.LayerNorm)]
+        assert kinds[:2] == ["Dropout", "LayerNorm"] and len(kinds) % 2 == 0
+    x = torch.randn(32, tr.obs_dim), torch.randn(32, tr.act_dim), torch.randn(32, tr.task_dim
+                                                                             if tr.oracle else
+                                                                             tr.cfg["context_dim"])
+    assert not torch.equal(tr.q_net(*x), tr.q_net(*x))
+    r = run("cheetah_dir", "smoke", critic_layer_norm=True, critic_dropout=0.01,
+            batch_transitions=16)
+    assert r.status == "COMPLETED"
