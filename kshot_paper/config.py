@@ -195,6 +195,7 @@ def default_config():
     critic_updates = _p.get("critic_updates", 8)  # L^Q/L^V steps per iteration
     batch_sequences = _p.get("batch_sequences", 8)  # task sequences per critic batch
     batch_transitions = _p.get("batch_transitions", 0)  # 0: every slot of them | n: n drawn
+    encoder_every = _p.get("encoder_every", 1)  # (n drawn) re-encode every k-th critic step
     replay_meta_updates = _p.get("replay_meta_updates", 0)  # extra θ steps from D (0: Alg. 1)
     replay_capacity = 2000  # task sequences kept in D
     explore_weight = _p.get("explore_weight", 0.0)  # weight of J^SAC(θ) on the trial states

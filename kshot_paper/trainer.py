@@ -120,8 +120,8 @@ CONFIG_RULES: dict[str, Rule] = {
     "first_order": _FLAG,
     **dict.fromkeys(("trials", "horizon", "n_tasks", "n_iterations", "critic_updates",
                      "batch_sequences", "replay_capacity", "eval_every", "n_eval_tasks",
-                     "checkpoint_every", "context_dim", "embed_dim", "torch_threads"),
-                    _int_at_least(1)),
+                     "checkpoint_every", "context_dim", "embed_dim", "torch_threads",
+                     "encoder_every"), _int_at_least(1)),
     **dict.fromkeys(("replay_meta_updates", "batch_transitions"), _int_at_least(0)),
     "max_env_steps": _int_at_least(1, none=True),
     **dict.fromkeys(("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
@@ -296,6 +296,7 @@ class KShotTrainer:
                                      self.act_dim, self.task_dim)
         self.iteration = 0
         self.env_steps = 0
+        self._encoded = None  # the sequences last encoded for transition batches
         self.stage = "before iteration 1"  # where the run is, for the non-finite errors
 
     def _at(self, what: str) -> str:
@@ -552,16 +553,18 @@ class KShotTrainer:
             soft_update(self.encoder_target, self.encoder, cfg["delta"])
         return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
 
-    def transition_batch(self):
+    def transition_batch(self, reuse: bool = False):
         """``batch_transitions`` independent transitions for one critic step (a PEARL-style
         batch, instead of every slot of ``batch_sequences`` whole sequences).
 
         The oracle's context needs no sequence: the transitions are drawn from the whole of D.
         With the LSTM context, ``batch_sequences`` sequences are drawn and encoded as in
         :meth:`replay_batch` (φ gets L^Q's gradient through them), and the transitions are
-        drawn from their valid slots. Returns the critic step's inputs (flat ``[n, ·]``) and
-        the sequences with their contexts (``None, None`` for the oracle), which the adapting
-        methods' replay meta-update still needs whole.
+        drawn from their valid slots. ``reuse`` draws them from the sequences encoded last,
+        their contexts detached: no LSTM pass, and φ does not move on that step (the cost of
+        the encoding is shared by ``encoder_every`` critic steps). Returns the critic step's
+        inputs (flat ``[n, ·]``) and the sequences with their contexts (``None, None`` for the
+        oracle), which the adapting methods' replay meta-update still needs whole.
         """
         cfg = self.cfg
         n, across = cfg["batch_transitions"], cfg["bootstrap_across_episodes"]
@@ -574,13 +577,18 @@ class KShotTrainer:
                     "c_t": c, "c_next": c, "boot_obs": boot_obs[:, 0],
                     "not_done": not_done[:, 0]}
             return step, None, None
-        batch, ctx_all = self.replay_batch()
-        boot_obs, not_done = bootstrap_inputs(batch, across, cfg["finite_horizon"])
-        c_next = ctx_all[:, 1:]
-        if self.encoder_target is not None:
-            with torch.no_grad():
-                c_next = self.encoder_target.sequence(batch["obs"], batch["act"], batch["rew"],
-                                                      batch["next_obs"], batch["lengths"])[:, 1:]
+        if reuse and self._encoded is not None:
+            batch, ctx_all, c_next, boot_obs, not_done = self._encoded
+        else:
+            batch, ctx_all = self.replay_batch()
+            boot_obs, not_done = bootstrap_inputs(batch, across, cfg["finite_horizon"])
+            c_next = ctx_all[:, 1:]
+            if self.encoder_target is not None:
+                with torch.no_grad():
+                    c_next = self.encoder_target.sequence(
+                        batch["obs"], batch["act"], batch["rew"], batch["next_obs"],
+                        batch["lengths"])[:, 1:]
+            self._encoded = (batch, ctx_all.detach(), c_next.detach(), boot_obs, not_done)
         slots = batch["mask"].nonzero()  # [valid, 2]: (sequence, t)
         pick = torch.from_numpy(self.rngs.np.integers(0, slots.shape[0], size=n))
         b, t = slots[pick.to(slots.device)].unbind(1)
@@ -589,11 +597,12 @@ class KShotTrainer:
                 "not_done": not_done[b, t]}
         return step, batch, ctx_all
 
-    def transition_updates(self, meta: bool) -> dict[str, float]:
-        """One critic step on :meth:`transition_batch`, then (``meta``) one θ step: SAC's own
-        policy step J^SAC on the same states for a method that does not adapt (the oracle,
-        context only), the replay meta-update on the whole sequences for one that does."""
-        step, batch, ctx_all = self.transition_batch()
+    def transition_updates(self, meta: bool, reuse: bool = False) -> dict[str, float]:
+        """One critic step on :meth:`transition_batch` (``reuse``: of the sequences encoded
+        last), then (``meta``) one θ step: SAC's own policy step J^SAC on the same states for
+        a method that does not adapt (the oracle, context only), the replay meta-update on the
+        whole sequences for one that does."""
+        step, batch, ctx_all = self.transition_batch(reuse)
         eps = torch.randn(step["obs"].shape[0], self.act_dim,
                           generator=self.rngs.torch).to(self.device)
         update = self.critic_step(**step, eps=eps)
@@ -703,6 +712,7 @@ class KShotTrainer:
         """One pass of Algorithm 1's outer loop over N tasks."""
         cfg = self.cfg
         self.stage = f"iteration {self.iteration + 1}"
+        self._encoded = None  # (transition batches) no encoding outlives its iteration
         tasks = self.sample_tasks(cfg["n_tasks"])
         trial, carry = self.sample_trials(self.envs, tasks)
         params = self.adapt(trial)
@@ -723,7 +733,7 @@ class KShotTrainer:
                               f"{cfg['critic_updates']}")
                 meta = u < cfg["replay_meta_updates"] and cfg["outer_estimator"] == "critic"
                 if cfg["batch_transitions"]:
-                    update = self.transition_updates(meta)
+                    update = self.transition_updates(meta, reuse=u % cfg["encoder_every"] > 0)
                 else:
                     batch, ctx_all = self.replay_batch()
                     update = self.critic_update(batch, ctx_all)

@@ -114,7 +114,8 @@ BAD = {
 KIND = {
     **dict.fromkeys(("trials", "horizon", "n_tasks", "n_iterations", "critic_updates",
                      "batch_sequences", "replay_capacity", "eval_every", "n_eval_tasks",
-                     "checkpoint_every", "context_dim", "embed_dim", "torch_threads"), "int>=1"),
+                     "checkpoint_every", "context_dim", "embed_dim", "torch_threads",
+                     "encoder_every"), "int>=1"),
     **dict.fromkeys(("replay_meta_updates", "batch_transitions"), "int>=0"),
     **dict.fromkeys(("inner_lr", "alpha_temp", "policy_lr", "critic_lr", "encoder_lr",
                      "max_grad_norm", "explore_weight", "reward_scale"), "number>=0"),

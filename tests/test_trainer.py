@@ -633,3 +633,29 @@ def test_droq_style_critics_drop_units_in_every_update_and_train():
     r = run("cheetah_dir", "smoke", critic_layer_norm=True, critic_dropout=0.01,
             batch_transitions=16)
     assert r.status == "COMPLETED"
+
+
+def test_encoder_every_shares_one_encoding_between_critic_steps_and_moves_phi_once():
+    """With encoder_every=3 the LSTM encodes on critic steps 1 and 4 of an iteration only: the
+    steps between draw from the same sequences with detached contexts, and φ moves only on the
+    steps that encoded."""
+    tr = KShotTrainer(_smoke_cfg("cheetah_dir", batch_transitions=20, encoder_every=3,
+                                 critic_updates=4, replay_meta_updates=0))
+    tr.iterate()
+    calls, moved = [], []
+    original = tr.encoder.sequence
+
+    def counting(*a, **k):
+        calls.append(1)
+        return original(*a, **k)
+
+    tr.encoder.sequence = counting
+    tr._encoded = None
+    for u in range(4):
+        before = copy.deepcopy(tr.encoder.state_dict())
+        step, batch, _ = tr.transition_batch(reuse=u % 3 > 0)
+        assert step["c_t"].requires_grad == (u % 3 == 0)
+        tr.critic_step(**step, eps=torch.zeros(20, tr.act_dim))
+        moved.append(any(not torch.equal(v, tr.encoder.state_dict()[k])
+                         for k, v in before.items()))
+    assert len(calls) == 2 and moved == [True, False, False, True]
