@@ -85,7 +85,8 @@ class RunSpec:
     @property
     def name(self) -> str:
         """The folder name of its published record, e.g. ``kshot_seed1``."""
-        extra = "".join(f"_{k}-{v}" for k, v in self.updates)
+        extra = "".join(f"_{k}-{'x'.join(map(str, v)) if isinstance(v, list | tuple) else v}"
+                        for k, v in self.updates)
         return f"{self.method}_seed{self.seed}{extra}"
 
 

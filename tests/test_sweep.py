@@ -268,3 +268,11 @@ def test_a_local_ray_that_misses_rays_startup_timeout_is_started_again(monkeypat
     assert [c if c == "shutdown" else c["address"] for c in calls] == \
         ["local", "shutdown", "local", "shutdown"]
     assert calls[2]["num_cpus"] == 2
+
+
+def test_a_record_name_writes_a_list_update_without_spaces_or_brackets():
+    from kshot_paper.experiments import RunSpec
+
+    spec = RunSpec("cheetah_dir", "long", "oracle", 2, (("hidden", [300, 300, 300]),
+                                                        ("max_env_steps", 100000)))
+    assert spec.name == "oracle_seed2_hidden-300x300x300_max_env_steps-100000"
