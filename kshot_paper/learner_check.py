@@ -230,10 +230,12 @@ LADDER_BUDGETS = (50_000, 100_000)
 #: config keys that say where and how a run ran, not what it learned with
 _NOT_LEARNING = {"seed", "max_env_steps", "n_iterations", "progress", "checkpoint_dir",
                  "resume", "device", "torch_threads"}
-_SHORT = {"batch_transitions": "transitions", "critic_updates": "critic steps/it",
-          "replay_meta_updates": "θ steps/it", "hidden": "hidden",
-          "critic_layer_norm": "LayerNorm", "policy_lr": "θ lr", "critic_lr": "critic lr",
-          "encoder_lr": "φ lr"}
+_SHORT = {"batch_transitions": "{} independent transitions",
+          "critic_updates": "{} critic steps/it", "replay_meta_updates": "{} θ steps/it",
+          "hidden": "hidden {}", "critic_layer_norm": "LayerNorm {}",
+          "critic_dropout": "dropout {}", "target_entropy": "α tuned (target {}/dim)",
+          "policy_lr": "θ lr {}", "critic_lr": "critic lr {}", "encoder_lr": "φ lr {}",
+          "encoder_every": "encode every {} steps", "batch_sequences": "{} sequences"}
 
 
 def pearl_mean(benchmark: str, budget: float, path: Path = PEARL_LOGS) -> tuple[float, int]:
@@ -267,8 +269,11 @@ def rung_label(key: tuple) -> str:
                 "crossq": "sb3-contrib CrossQ (defaults)"}[key[0][1]]
     if not key:
         return "long preset (2 whole sequences, 1/12)"
-    return ", ".join(f"{_SHORT.get(k, k)} {'×'.join(map(str, v)) if isinstance(v, tuple) else v}"
-                     for k, v in key)
+    def word(k, v):
+        v = "×".join(map(str, v)) if isinstance(v, tuple) else v
+        return _SHORT.get(k, k + " {}").format(v).replace("LayerNorm True", "LayerNorm")
+
+    return ", ".join(word(k, v) for k, v in key)
 
 
 def _per_100k(rec) -> tuple[float, str]:

@@ -97,6 +97,7 @@ def test_a_rung_is_named_by_what_it_changes_from_the_long_preset(tmp_path):
     key = rung_key(probe, base)
     assert key == (("batch_transitions", 256), ("critic_updates", 1200),
                    ("hidden", (300, 300, 300)))
-    assert rung_label(key) == "transitions 256, critic steps/it 1200, hidden 300×300×300"
+    assert rung_label(key) == ("256 independent transitions, 1200 critic steps/it, "
+                               "hidden 300×300×300")
     ref = SimpleNamespace(config={"algo": "sac", "benchmark": "cheetah_dir"})
     assert rung_label(rung_key(ref, base)) == "stable-baselines3 SAC (defaults)"
