@@ -153,7 +153,7 @@ def train_reference(cfg: dict, run) -> float:
                                  test_tasks)
     eval_rng = np.random.default_rng(cfg["seed"] + 1_000_003)
     model = build_model(cfg["algo"], env, cfg["seed"])
-    run.info.update(code=code_version(), torch=torch.__version__,
+    run.info.update(code=code_version(), torch=str(torch.__version__),
                     library=f"stable-baselines3 {stable_baselines3.__version__}")
     t0, c0 = time.time(), time.process_time()
     last = {}

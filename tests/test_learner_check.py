@@ -73,6 +73,7 @@ def test_a_short_reference_run_logs_test_returns_against_env_steps():
     assert r.status == "COMPLETED"
     assert r.info["env_steps"] == 240 and r.info["final_eval"]["test/return"] == r.result
     assert r.info["library"].startswith("stable-baselines3 ")
+    assert type(r.info["torch"]) is str  # not torch's TorchVersion, which JSON spells out
 
 
 def test_pearl_mean_is_the_mean_of_its_five_seeds_interpolated():
