@@ -619,13 +619,17 @@ class KShotTrainer:
         objective = adapt_eqs.critic_meta_objective(
             self.stacked_theta(1), self.policy, self.q_net, obs[None], ctx.detach()[None],
             eps[None], self.alpha)
-        check_finite(self._at("the policy step (eq. 6)"), objective=objective)
+        self._ascend_theta(objective, "the policy step (eq. 6)", "objective")
+        return {"loss/meta_replay": -float(objective.detach())}
+
+    def _ascend_theta(self, objective: torch.Tensor, where: str, name: str) -> None:
+        """One Adam step of θ up ``objective``, refusing a non-finite objective or θ."""
+        check_finite(self._at(where), **{name: objective})
         self.policy_opt.zero_grad(set_to_none=True)
         (-objective).backward()
         self._clip(self.policy.parameters())
         self.policy_opt.step()
-        check_finite_parameters(self._at("the policy step (eq. 6)"), policy=self.policy)
-        return {"loss/meta_replay": -float(objective.detach())}
+        check_finite_parameters(self._at(where), policy=self.policy)
 
     def replay_meta_update(self, batch, ctx_all, split: bool = True) -> dict[str, float]:
         """Extra meta-updates from D (an off-policy addition to Algorithm 1, as PEARL trains
@@ -639,12 +643,7 @@ class KShotTrainer:
         same objectives (tested) on a quarter to three quarters of the states.
         """
         objective, j_meta = self.replay_meta_objective(batch, ctx_all, split)
-        check_finite(self._at("the replay meta-update"), meta_objective=objective)
-        self.policy_opt.zero_grad(set_to_none=True)
-        (-objective).backward()
-        self._clip(self.policy.parameters())
-        self.policy_opt.step()
-        check_finite_parameters(self._at("the replay meta-update"), policy=self.policy)
+        self._ascend_theta(objective, "the replay meta-update", "meta_objective")
         return {"loss/meta_replay": -float(j_meta.detach())}
 
     def replay_meta_objective(self, batch, ctx_all, split: bool = True, *,
