@@ -235,7 +235,8 @@ _SHORT = {"batch_transitions": "{} independent transitions",
           "hidden": "hidden {}", "critic_layer_norm": "LayerNorm {}",
           "critic_dropout": "dropout {}", "target_entropy": "α tuned (target {}/dim)",
           "policy_lr": "θ lr {}", "critic_lr": "critic lr {}", "encoder_lr": "φ lr {}",
-          "encoder_every": "encode every {} steps", "batch_sequences": "{} sequences"}
+          "encoder_every": "encode every {} steps", "batch_sequences": "{} sequences",
+          "inner_lr": "step size β = {}"}
 
 
 def pearl_mean(benchmark: str, budget: float, path: Path = PEARL_LOGS) -> tuple[float, int]:
