@@ -271,6 +271,8 @@ def rung_label(key: tuple) -> str:
     if not key:
         return "long preset (2 whole sequences, 1/12)"
     def word(k, v):
+        if isinstance(v, float):
+            v = f"{v:g}".replace("-", "−")
         v = "×".join(map(str, v)) if isinstance(v, tuple) else v
         return _SHORT.get(k, k + " {}").format(v).replace("LayerNorm True", "LayerNorm")
 
