@@ -370,11 +370,16 @@ def _rung_curves(recs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return steps, vals.mean(0), vals.min(0), vals.max(0)
 
 
+#: the rungs the figure draws: the batch and the update ratio (the table has every rung)
+FIGURE_KEYS = {"batch_transitions", "critic_updates", "replay_meta_updates"}
+
+
 def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
                   long_records: Path = Path("records/long"), figures_dir="figures"):
-    """``figures/learner_check.png``: per benchmark, every rung's mean test return over its
-    seeds (band: the seeds' range, n in the legend), the reference dashed, PEARL's own 5-seed
-    mean ± std as a grey band, over the first 100 k env steps."""
+    """``figures/learner_check.png``: per benchmark, the mean test return over its seeds of
+    every rung that changes only the batch or the update ratio (band: the seeds' range, n in
+    the legend), the reference dashed, PEARL's own 5-seed mean ± std as a grey band, over the
+    first 100 k env steps."""
     import matplotlib.pyplot as plt
     import pandas as pd
 
@@ -382,7 +387,7 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
     from kshot_paper.plots import save
     from kshot_paper.records import load_records
 
-    fig, axes = plt.subplots(1, len(benchmarks), figsize=(6.4 * len(benchmarks), 4.6),
+    fig, axes = plt.subplots(1, len(benchmarks), figsize=(6.4 * len(benchmarks), 5.2),
                              squeeze=False)
     logs = pd.read_csv(PEARL_LOGS)
     for ax, bench in zip(axes[0], benchmarks, strict=True):
@@ -392,7 +397,9 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
                  if "algo" in r.config or r.config.get("method") == "oracle"]
         groups: dict[tuple, list] = {}
         for rec in recs:
-            groups.setdefault(rung_key(rec, base), []).append(rec)
+            key = rung_key(rec, base)
+            if key[:1] == (("reference", "sac"),) or {k for k, _ in key} <= FIGURE_KEYS:
+                groups.setdefault(key, []).append(rec)
         colours = iter(plt.get_cmap("tab10").colors)
         for key in sorted(groups, key=lambda k: (k[:1] == (("reference", "sac"),), k)):
             x, mean, lo, hi = _rung_curves(groups[key])
@@ -415,7 +422,8 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
         ax.set_xlabel("environment steps")
         ax.set_ylabel("test return (6 deterministic episodes)")
         ax.set_xlim(0, 102_000)
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2,
+                  frameon=False)  # below the axes: no curve hidden
     fig.tight_layout()
     paths = save(fig, "learner_check", figures_dir)
     plt.close(fig)
