@@ -285,6 +285,10 @@ def _per_100k(rec) -> tuple[float, str]:
 
     steps = rec.info.get("env_steps") or float("nan")
     if "cpu_minutes" in rec.info:
+        resumed = rec.info.get("resumed_from") or {}
+        if resumed:  # the CPU time is the resuming process's: count only its env steps
+            cfg = rec.config
+            steps -= resumed["iteration"] * cfg["n_tasks"] * (cfg["trials"] + 1) * cfg["horizon"]
         return rec.info["cpu_minutes"] * 1e5 / steps, "cpu"
     run = json.loads((rec.path / "run.json").read_text())
     wall = (datetime.fromisoformat(run["stop_time"])
@@ -387,7 +391,7 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
     from kshot_paper.plots import save
     from kshot_paper.records import load_records
 
-    fig, axes = plt.subplots(1, len(benchmarks), figsize=(6.4 * len(benchmarks), 5.2),
+    fig, axes = plt.subplots(1, len(benchmarks), figsize=(7.6 * len(benchmarks), 5.2),
                              squeeze=False)
     logs = pd.read_csv(PEARL_LOGS)
     for ax, bench in zip(axes[0], benchmarks, strict=True):

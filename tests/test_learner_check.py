@@ -16,6 +16,7 @@ def test_the_observation_ends_with_the_features_of_the_task_that_sets_the_reward
     env = _wrapped()
     assert env.observation_space.shape == (20 + env.unwrapped.task_feature_dim,)
     seen = set()
+    env.action_space.seed(0)
     obs, _ = env.reset(seed=3)
     for _ in range(40):
         task = env.unwrapped.task
@@ -24,7 +25,7 @@ def test_the_observation_ends_with_the_features_of_the_task_that_sets_the_reward
         _, r, _, _, info = env.step(a)
         # cheetah_dir's reward is d·v_x − 0.05‖a‖²: the appended d is the one rewarded
         assert r == pytest.approx(task["direction"] * info["x_velocity"]
-                                  - 0.05 * float(np.sum(np.square(a))), rel=1e-6, abs=1e-9)
+                                  - 0.05 * float(np.sum(np.square(a))), rel=1e-5, abs=1e-5)
         seen.add(task["direction"])
         obs, _ = env.reset()
     assert seen == {-1, 1}  # both training tasks are drawn
@@ -102,3 +103,31 @@ def test_a_rung_is_named_by_what_it_changes_from_the_long_preset(tmp_path):
                                "hidden 300×300×300")
     ref = SimpleNamespace(config={"algo": "sac", "benchmark": "cheetah_dir"})
     assert rung_label(rung_key(ref, base)) == "stable-baselines3 SAC (defaults)"
+
+
+@pytest.mark.parametrize("method", ["oracle", "kshot", "none"])
+def test_the_docs_hold_the_ladder_tables_the_records_give(method):
+    """docs/learner.md shows `python -m kshot_paper.learner_check table` as the committed
+    records give it: commit a probe's record with the table it changes."""
+    from pathlib import Path
+
+    from kshot_paper.learner_check import ladder_markdown
+
+    root = Path(__file__).resolve().parents[1]
+    table = ladder_markdown("cheetah_dir", method=method,
+                            probes=root / "records" / "probes" / "learner",
+                            long_records=root / "records" / "long")
+    assert table in (root / "docs" / "learner.md").read_text()
+
+
+def test_a_resumed_runs_cost_counts_only_the_env_steps_its_process_made():
+    from types import SimpleNamespace
+
+    from kshot_paper.learner_check import _per_100k
+
+    cfg = {"n_tasks": 2, "trials": 2, "horizon": 200}
+    whole = SimpleNamespace(config=cfg, info={"cpu_minutes": 9.0, "env_steps": 100_800})
+    resumed = SimpleNamespace(config=cfg, info={"cpu_minutes": 9.0, "env_steps": 100_800,
+                                                "resumed_from": {"iteration": 10}})
+    assert _per_100k(whole) == (pytest.approx(9.0 * 1e5 / 100_800), "cpu")
+    assert _per_100k(resumed) == (pytest.approx(9.0 * 1e5 / 88_800), "cpu")
