@@ -18,7 +18,7 @@ from __future__ import annotations
 from sacred import Experiment
 
 from kshot_paper.envs.tasks import BENCHMARKS
-from kshot_paper.trainer import ConfigError, check_keys_and_seed
+from kshot_paper.trainer import PRESET_NAMES, ConfigError, check_keys_and_seed
 
 
 class KShotExperiment(Experiment):
@@ -53,7 +53,19 @@ ex = KShotExperiment("kshot", save_git_info=False)
 @ex.config_hook
 def _refuse_unknown_keys_and_bad_seeds(config, command_name, logger):
     check_keys_and_seed(config)
+    check_preset(config.get("benchmark"), config.get("preset"))
     return {}
+
+
+def check_preset(benchmark, preset) -> None:
+    """Refuse a preset the benchmark does not have (``long`` on nav2d would otherwise train at
+    the default sizes), naming the benchmark's presets. Other bad values are left to
+    :func:`~kshot_paper.trainer.validate_config`."""
+    if preset is None or benchmark not in PRESETS or not isinstance(preset, str):
+        return
+    if preset in PRESET_NAMES and preset not in PRESETS[benchmark]:
+        raise ConfigError(f"preset={preset!r} is not allowed with benchmark={benchmark!r}; "
+                          f"its presets are {list(PRESETS[benchmark])}, or None", "preset")
 
 
 @ex.pre_run_hook
@@ -65,6 +77,19 @@ def _fail_a_refused_config(_run):
 # default scope below. Measured run times are in the README.
 _NAV_NET = {"hidden": (64, 64), "context_dim": 32, "embed_dim": 32}
 _MJ_NET = {"hidden": (256, 256), "context_dim": 64, "embed_dim": 64}
+# The long preset's sizes (also the base of the strong one).
+_LONG = {"n_iterations": 100_000, "max_env_steps": 500_000, "n_tasks": 2,
+         "critic_updates": 100, "batch_sequences": 2, "replay_meta_updates": 25,
+         "eval_every": 10, "n_eval_tasks": 6, "checkpoint_every": 10, **_MJ_NET,
+         **{  # tuned for this budget by short probes (docs/long_preset.md)
+             # more learning per critic update at no extra cost
+             "policy_lr": 1e-3, "critic_lr": 1e-3, "encoder_lr": 1e-3,
+             # against the late collapse of the quick config run on past 400 k
+             "twin_q": True, "target_encoder": True,
+             # each adaptation's own best step size at the quick budget (2 seeds per
+             # value, docs/tuning.md); above ~5e-4 eq. (12)'s step turns its
+             # meta-gradient around as soon as Q grows, and θ never learns
+             "inner_lr": 0.03, "score_inner_lr": 3e-4}}
 PRESETS: dict[str, dict[str, dict]] = {
     "nav2d": {
         "smoke": {"n_iterations": 3, "n_tasks": 4, "critic_updates": 2, "batch_sequences": 4,
@@ -95,18 +120,13 @@ for _mj in ("cheetah_dir", "cheetah_vel", "ant_dir"):
         # Fig. 4 at a budget that learns: 500 k env steps for every method (``max_env_steps``
         # ends the run; Ant's early terminations make its iterations shorter, so the iteration
         # count is only a cap). Sizes as quick: an iteration is 1,200 env steps on HalfCheetah.
-        "long": {"n_iterations": 100_000, "max_env_steps": 500_000, "n_tasks": 2,
-                 "critic_updates": 100, "batch_sequences": 2, "replay_meta_updates": 25,
-                 "eval_every": 10, "n_eval_tasks": 6, "checkpoint_every": 10, **_MJ_NET,
-                 **{  # tuned for this budget by short probes (docs/long_preset.md)
-                     # more learning per critic update at no extra cost
-                     "policy_lr": 1e-3, "critic_lr": 1e-3, "encoder_lr": 1e-3,
-                     # against the late collapse of the quick config run on past 400 k
-                     "twin_q": True, "target_encoder": True,
-                     # each adaptation's own best step size at the quick budget (2 seeds per
-                     # value, docs/tuning.md); above ~5e-4 eq. (12)'s step turns its
-                     # meta-gradient around as soon as Q grows, and θ never learns
-                     "inner_lr": 0.03, "score_inner_lr": 3e-4}},
+        "long": dict(_LONG),
+        # long's budget and sizes on a learner that keeps pace with PEARL (docs/learner.md):
+        # each critic step on 256 independent transitions, one per env step on HalfCheetah
+        # (Ant's shorter iterations get more per env step), one θ step per 12 critic steps, and
+        # one LSTM encoding of the drawn sequences shared by 12 critic steps
+        "strong": {**_LONG, "batch_transitions": 256, "critic_updates": 1200,
+                   "replay_meta_updates": 100, "encoder_every": 12},
     }
 
 # What every preset adds to Algorithm 1 as printed, on every benchmark (measured effects in the
@@ -169,7 +189,7 @@ PAPER_TRIALS = {"nav2d": 3, "cheetah_dir": 2, "cheetah_vel": 2, "ant_dir": 2}
 @ex.config
 def default_config():
     benchmark = "nav2d"  # nav2d | cheetah_dir | cheetah_vel | ant_dir
-    preset = None  # None: Algorithm 1 as printed | smoke | quick | long (500 k steps) | paper
+    preset = None  # None: Algorithm 1 as printed | smoke | quick | long | strong | paper
     seed = 1  # seeds python, numpy, torch and every environment reset
     method = "kshot"  # kshot (the paper) | oracle (true task as context) | random (uniform)
     adaptation = "reparam"  # reparam: eq. (17) | score: eq. (12) | none: no gradient step
@@ -257,6 +277,11 @@ def quick():
 @ex.named_config
 def long():
     preset = "long"  # MuJoCo only: 500 k env steps per run (about 1-2 h on one core)
+
+
+@ex.named_config
+def strong():
+    preset = "strong"  # MuJoCo only: long's 500 k env steps, 12x its updates (about 3 h a run)
 
 
 @ex.named_config

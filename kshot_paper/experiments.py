@@ -730,7 +730,7 @@ def default_methods(preset: str) -> dict[str, int]:
         return {"kshot": 2, "score": 1, "none": 1, "oracle": 1, "random": 1}
     if preset == "quick":
         return {"kshot": 3, "score": 2, "none": 2, "oracle": 2, "random": 2}
-    if preset == "long":  # context only gets 3 seeds: the paired question is method vs it
+    if preset in ("long", "strong"):  # context only gets 3: the paired question is method vs it
         return {"kshot": 3, "none": 3, "oracle": 2, "random": 2, "score": 1}
     return {m: 3 for m in METHODS}
 
@@ -767,7 +767,8 @@ def main(argv: list[str] | None = None) -> int:
     # restore it, so that Ctrl-C (or kill -INT) still stops the sweep cleanly.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-    from kshot_paper.config import PRESETS  # sacred: for the command line, not in Ray's workers
+    # sacred: for the command line, not in Ray's workers
+    from kshot_paper.config import PRESET_NAMES, PRESETS
 
     ap = argparse.ArgumentParser(prog="python -m kshot_paper.experiments",
                                  description="Train a benchmark's methods × seeds as Ray tasks: "
@@ -775,12 +776,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("methods", nargs="*", help="NAME=SEEDS, e.g. kshot=3 none=3 "
                     "(default: the preset's set)")
     ap.add_argument("--benchmark", required=True, choices=list(PRESETS))
-    ap.add_argument("--preset", default="long", choices=["smoke", "quick", "long", "paper"])
+    ap.add_argument("--preset", default="long", choices=list(PRESET_NAMES))
     ap.add_argument("--store", "--runs-dir", dest="store", help="the FileStorage folder of "
                     "the runs and their checkpoints, on a path every node sees "
                     "(default runs/<preset>/<benchmark>)")
     ap.add_argument("--publish-dir", help="where completed records are copied (default "
-                    "records/long/<benchmark> for long, none otherwise)")
+                    "records/<preset>/<benchmark> for long and strong, none otherwise)")
     ap.add_argument("--address", help="the Ray cluster to run on, HEAD:PORT as `ray start "
                     "--head` printed it (run the sweep on one of its nodes); default "
                     "RAY_ADDRESS, else a private Ray on this machine")
@@ -797,8 +798,11 @@ def main(argv: list[str] | None = None) -> int:
     methods = _method_counts(args.methods) if args.methods else default_methods(args.preset)
     updates = tuple(sorted(_config_updates(args.set).items()))
     store = Path(args.store or Path("runs") / args.preset / args.benchmark)
-    publish_dir = args.publish_dir or (Path("records") / "long" / args.benchmark
-                                       if args.preset == "long" else None)
+    if args.preset not in PRESETS[args.benchmark]:
+        ap.error(f"--preset {args.preset!r} is not allowed with --benchmark {args.benchmark!r}; "
+                 f"its presets are {list(PRESETS[args.benchmark])}")
+    publish_dir = args.publish_dir or (Path("records") / args.preset / args.benchmark
+                                       if args.preset in ("long", "strong") else None)
     specs = [RunSpec(args.benchmark, args.preset, m, s, updates) for m, n in methods.items()
              for s in range(1, n + 1)]
     if args.plan:

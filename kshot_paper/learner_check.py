@@ -226,10 +226,10 @@ def run_references(benchmark: str, seeds, algo: str = "sac", store: Path | None 
 # -- the probe ladder: its table and figure, from the records ---------------------------------
 
 PEARL_LOGS = Path(__file__).with_name("data") / "pearl_paper_logs.csv"
-LADDER_BUDGETS = (50_000, 100_000)
+LADDER_BUDGETS = (50_000, 100_000, 200_000)
 #: config keys that say where and how a run ran, not what it learned with
 _NOT_LEARNING = {"seed", "max_env_steps", "n_iterations", "progress", "checkpoint_dir",
-                 "resume", "device", "torch_threads"}
+                 "resume", "device", "torch_threads", "preset"}
 _SHORT = {"batch_transitions": "{} independent transitions",
           "critic_updates": "{} critic steps/it", "replay_meta_updates": "{} θ steps/it",
           "hidden": "hidden {}", "critic_layer_norm": "LayerNorm {}",
@@ -264,7 +264,18 @@ def rung_key(rec, base: dict) -> tuple:
     return tuple(diff)
 
 
+def strong_key(benchmark: str = "cheetah_dir") -> tuple:
+    """The rung key of the strong preset: what it changes from the long one."""
+    from kshot_paper.config import PRESETS
+
+    long, strong = PRESETS[benchmark]["long"], PRESETS[benchmark]["strong"]
+    return tuple(sorted((k, v) for k, v in strong.items() if long.get(k) != v))
+
+
 def rung_label(key: tuple) -> str:
+    if key == strong_key():
+        return ("strong preset (256 independent transitions, 1200 critic steps/it, 100 θ "
+                "steps/it, encode every 12 steps)")
     if key and key[0][0] == "reference":
         return {"sac": "stable-baselines3 SAC (defaults)",
                 "crossq": "sb3-contrib CrossQ (defaults)"}[key[0][1]]
@@ -351,18 +362,45 @@ def _num(v: float) -> str:
 def ladder_markdown(benchmark: str, **kw) -> str:
     """The ladder as the docs' markdown table, PEARL's own 5-seed mean as its last row."""
     df = ladder(benchmark, **kw)
-    lines = ["| rung | seeds | 50 k | 100 k (per seed) | gradient steps per env step | "
-             "transitions per gradient step | minutes per 100 k env steps |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| rung | seeds | 50 k | 100 k (per seed) | 200 k (per seed) | gradient steps per "
+             "env step | transitions per gradient step | minutes per 100 k env steps |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+
+    def with_seeds(r, budget: str) -> str:
+        if not np.isfinite(r[budget]):
+            return "—"
+        return f"{_num(r[budget])} ({', '.join(_num(v) for v in r[budget + ' per seed'])})"
+
     for r in df.to_dict("records"):
-        per_seed = ", ".join(_num(v) for v in r["100 k per seed"])
-        lines.append(f"| {r['rung']} | {r['seeds']} | {_num(r['50 k'])} | {_num(r['100 k'])} "
-                     f"({per_seed}) | {r['steps per env step']:.3g} | "
-                     f"{r['transitions per step']} | {r['min per 100 k']:.1f} ({r['clock']}) |")
-    (p50, n), (p100, _) = (pearl_mean(benchmark, b) for b in LADDER_BUDGETS)
+        lines.append(f"| {r['rung']} | {r['seeds']} | {_num(r['50 k'])} | "
+                     f"{with_seeds(r, '100 k')} | {with_seeds(r, '200 k')} | "
+                     f"{r['steps per env step']:.3g} | {r['transitions per step']} | "
+                     f"{r['min per 100 k']:.1f} ({r['clock']}) |")
+    (p50, n), (p100, _), (p200, _) = (pearl_mean(benchmark, b) for b in LADDER_BUDGETS)
     lines.append(f"| PEARL's own logs (infers the task) | {n} | {_num(p50)} | {_num(p100)} | "
-                 "| | |")
+                 f"{_num(p200)} | | | |")
     return "\n".join(lines)
+
+
+def update_docs(path: Path = Path("docs/learner.md"), benchmark: str = "cheetah_dir",
+                **kw) -> list[str]:
+    """Rewrite the ladder tables of ``path`` from the records: the text between
+    ``<!-- ladder:METHOD -->`` and ``<!-- /ladder:METHOD -->`` becomes
+    ``ladder_markdown(benchmark, method=METHOD)``. Returns the methods whose table changed."""
+    text = Path(path).read_text()
+    changed = []
+    for method in ("oracle", "kshot", "none"):
+        start, end = f"<!-- ladder:{method} -->\n", f"\n<!-- /ladder:{method} -->"
+        if start not in text:
+            continue
+        head, rest = text.split(start, 1)
+        old, tail = rest.split(end, 1)
+        new = ladder_markdown(benchmark, method=method, **kw)
+        if new != old:
+            changed.append(method)
+        text = head + start + new + end + tail
+    Path(path).write_text(text)
+    return changed
 
 
 def _rung_curves(recs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -449,12 +487,19 @@ def main(argv: list[str] | None = None) -> int:
     tab = sub.add_parser("table", help="print the probe ladder's markdown table")
     tab.add_argument("--benchmark", default="cheetah_dir", choices=list(MUJOCO))
     tab.add_argument("--method", default="oracle", choices=["oracle", "kshot", "none"])
+    doc = sub.add_parser("docs", help="rewrite the ladder tables of docs/learner.md from the "
+                         "records")
+    doc.add_argument("--file", type=Path, default=Path("docs/learner.md"))
     fig = sub.add_parser("figure", help="draw figures/learner_check.png from the records")
     fig.add_argument("--benchmarks", nargs="+", default=["cheetah_dir", "ant_dir"],
                      choices=list(MUJOCO))
     args = ap.parse_args(argv)
     if args.command == "table":
         print(ladder_markdown(args.benchmark, method=args.method))
+    elif args.command == "docs":
+        changed = update_docs(args.file)
+        print(f"{args.file}: " + (f"rewrote the {', '.join(changed)} tables" if changed
+                                  else "the tables already match the records"))
     elif args.command == "figure":
         print("\n".join(map(str, ladder_figure(tuple(args.benchmarks)))))
     if args.command == "reference":

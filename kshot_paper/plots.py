@@ -249,7 +249,7 @@ def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
 
     nav2d: Fig. 2, one Fig. 3 per method in :data:`FIG3_METHODS` that has a record (drawn
     from its lowest seed), and the method's critic check where its records log one; MuJoCo:
-    its Fig. 4 panel (``fig4_<benchmark>_long`` for records of the long preset).
+    its Fig. 4 panel (``fig4_<benchmark>_long`` / ``_strong`` for those presets' records).
     """
     written: list[Path] = []
     if not records:
@@ -273,9 +273,10 @@ def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
         if checked:
             written += save(critic_check_figure(checked), "nav2d_critic_check", figures_dir)
     else:
-        long = records[0].config.get("preset") == "long"  # the quick panels stay as they are
-        written += save(fig4_benchmark(records, benchmark),
-                        f"fig4_{benchmark}" + ("_long" if long else ""), figures_dir)
+        preset = records[0].config.get("preset")  # the quick panels keep their plain names
+        suffix = f"_{preset}" if preset in ("long", "strong") else ""
+        written += save(fig4_benchmark(records, benchmark), f"fig4_{benchmark}{suffix}",
+                        figures_dir)
     plt.close("all")
     return written
 

@@ -21,8 +21,8 @@ from kshot_paper import outputs
 
 ROOT = outputs.ROOT
 NOTEBOOKS = ROOT / "notebooks"
-PRESETS = ("smoke", "quick", "long", "paper")
-MUJOCO_ONLY = ("long",)  # presets that only the MuJoCo benchmarks have
+PRESETS = ("smoke", "quick", "long", "strong", "paper")
+MUJOCO_ONLY = ("long", "strong")  # presets that only the MuJoCo benchmarks have
 MUJOCO = ("cheetah_dir", "cheetah_vel", "ant_dir")
 KERNEL = "kshot-paper"
 
@@ -84,7 +84,7 @@ def run_jobs(jobs: list[Job], out: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="quick",
-                    help="smoke | quick | long (MuJoCo only) | paper (default quick)")
+                    help="smoke | quick | long, strong (MuJoCo only) | paper (default quick)")
     ap.add_argument("--out", default=None, help="records and executed notebooks "
                     "(default runs/<preset>)")
     ap.add_argument("--figures", default=None, help="figure folder (default figures/, "

@@ -102,7 +102,7 @@ def _number_in(low: float, high: float = math.inf) -> Rule:
 
 _FLAG = Rule("it must be true or false", lambda v: isinstance(v, bool))
 _PATH = Rule("give a path (a string) or None", lambda v: v is None or (isinstance(v, str) and v))
-PRESET_NAMES = ("smoke", "quick", "paper", "long")
+PRESET_NAMES = ("smoke", "quick", "paper", "long", "strong")
 SEED_LIMIT = 2**63  # numpy's and torch's generators take seeds in [0, 2**63)
 
 # Every key of the sacred config (kshot_paper/config.py) and what it allows; validate_config

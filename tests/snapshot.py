@@ -28,7 +28,7 @@ MACHINE = DATA / "machine.json"
 OTHER_CPU_RTOL = 2e-2
 
 BENCHMARKS = ("nav2d", "cheetah_dir", "cheetah_vel", "ant_dir")
-PRESETS = ("smoke", "quick", "long", "paper")
+PRESETS = ("smoke", "quick", "long", "strong", "paper")
 REFERENCES = ((), ("oracle",), ("random",))
 
 #: smoke runs: (named configs after ``<benchmark> smoke``, config updates), per benchmark.
@@ -40,8 +40,12 @@ NAV2D_METHODS = {"score": ((), {"adaptation": "score"}),
 
 
 def named_combinations() -> list[list[str]]:
-    """Every ``<benchmark> <preset> [oracle|random]`` list of named configs."""
-    return [[b, p, *r] for b, p, r in itertools.product(BENCHMARKS, PRESETS, REFERENCES)]
+    """Every ``<benchmark> <preset> [oracle|random]`` list of named configs (the presets the
+    benchmark has: another is refused)."""
+    from kshot_paper.config import PRESETS as SIZES
+
+    return [[b, p, *r] for b, p, r in itertools.product(BENCHMARKS, PRESETS, REFERENCES)
+            if p in SIZES[b]]
 
 
 def resolved_config(named: list[str]) -> dict:

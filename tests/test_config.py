@@ -13,6 +13,7 @@ from snapshot import BENCHMARKS, resolved_config
 
 import kshot_paper.train  # noqa: F401  (registers the experiment's main function)
 from kshot_paper.config import PRESETS, TUNED, ex
+from kshot_paper.config import resolved_config as resolve
 from kshot_paper.trainer import CONFIG_RULES, PRESET_NAMES, ConfigError, validate_config
 
 #: Every option beyond the paper at its "off" value: the paper's algorithm.
@@ -38,7 +39,7 @@ def test_without_a_preset_the_config_is_algorithm_1_as_printed(named):
 @pytest.mark.parametrize("bench", BENCHMARKS)
 def test_every_preset_applies_the_tuned_extras_under_its_own_sizes(bench):
     """TUNED reaches every preset; a key a preset sets itself wins over TUNED."""
-    for preset in ("smoke", "quick", "long", "paper"):
+    for preset in PRESETS[bench]:
         cfg = resolved_config([bench, preset])
         want = {k: v for k, v in {**TUNED[bench], **PRESETS[bench].get(preset, {})}.items()
                 if k not in PRESET_ONLY}
@@ -66,6 +67,28 @@ def test_the_long_preset_gives_each_adaptation_its_own_step_size(bench):
                    options={"--loglevel": "ERROR"})
     assert given.config["inner_lr"] == 0.5  # the command line still wins
     assert set(PRESET_ONLY).isdisjoint(default_config())
+
+
+def test_a_preset_the_benchmark_lacks_is_refused_naming_its_presets():
+    for preset in ("long", "strong"):
+        with pytest.raises(ConfigError, match=rf"preset='{preset}' is not allowed with "
+                           r"benchmark='nav2d'; its presets are \['smoke', 'quick', 'paper'\]"):
+            resolved_config(["nav2d", preset])
+    with pytest.raises(ConfigError, match="preset='long' is not allowed with benchmark='nav2d'"):
+        resolve(["nav2d"], {"preset": "long"})
+
+
+@pytest.mark.parametrize("bench", ["cheetah_dir", "cheetah_vel", "ant_dir"])
+def test_the_strong_preset_is_long_with_the_learner_that_keeps_pace(bench):
+    """Same budget, sizes and step sizes as long; only the update schedule differs."""
+    long, strong = resolved_config([bench, "long"]), resolved_config([bench, "strong"])
+    changed = {k: (long[k], strong[k]) for k in long if long[k] != strong[k]}
+    assert changed == {"preset": ("long", "strong"), "batch_transitions": (0, 256),
+                       "critic_updates": (100, 1200), "replay_meta_updates": (25, 100),
+                       "encoder_every": (1, 12)}
+    score = [resolve([bench, p], {"adaptation": "score"})["inner_lr"]
+             for p in ("long", "strong")]
+    assert score[0] == score[1] == PRESETS[bench]["long"]["score_inner_lr"]
 
 
 def test_algorithm_1_as_printed_runs_and_trains_theta_through_the_meta_update_only():

@@ -86,9 +86,19 @@ def test_bad_method_words_are_refused_before_any_work():
         experiments.main(["--benchmark", "cheetah_dir", "--preset", "smoke", "magic=2"])
 
 
-def test_long_preset_default_batch_meets_the_seed_counts():
-    assert experiments.default_methods("long") == {"kshot": 3, "none": 3, "oracle": 2,
-                                                  "random": 2, "score": 1}
+def test_a_preset_the_benchmark_lacks_is_refused_before_any_run(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        experiments.main(["--benchmark", "nav2d", "--preset", "long", "--plan",
+                          "--store", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert "--preset 'long' is not allowed with --benchmark 'nav2d'" in err
+    assert "['smoke', 'quick', 'paper']" in err and not (tmp_path / "runs").exists()
+
+
+def test_long_and_strong_default_batches_meet_the_seed_counts():
+    for preset in ("long", "strong"):
+        assert experiments.default_methods(preset) == {"kshot": 3, "none": 3, "oracle": 2,
+                                                      "random": 2, "score": 1}
 
 
 def test_publish_refuses_an_unfinished_run(grid, tmp_path):

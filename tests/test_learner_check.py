@@ -103,6 +103,25 @@ def test_a_rung_is_named_by_what_it_changes_from_the_long_preset(tmp_path):
                                "hidden 300×300×300")
     ref = SimpleNamespace(config={"algo": "sac", "benchmark": "cheetah_dir"})
     assert rung_label(rung_key(ref, base)) == "stable-baselines3 SAC (defaults)"
+    # a run of the strong preset and the same config given as --set on long are one rung
+    strong = SimpleNamespace(config=resolved_config(["cheetah_dir", "strong", "oracle"]))
+    given = SimpleNamespace(config={**base, "batch_transitions": 256, "critic_updates": 1200,
+                                    "replay_meta_updates": 100, "encoder_every": 12})
+    assert rung_key(strong, base) == rung_key(given, base)
+    assert rung_label(rung_key(strong, base)).startswith("strong preset")
+
+
+def test_the_docs_command_rewrites_only_the_marked_tables(tmp_path, monkeypatch):
+    from kshot_paper import learner_check
+
+    monkeypatch.setattr(learner_check, "ladder_markdown",
+                        lambda bench, method, **kw: f"| {method} table |")
+    doc = tmp_path / "learner.md"
+    doc.write_text("intro\n<!-- ladder:kshot -->\n| stale |\n<!-- /ladder:kshot -->\nend\n")
+    assert learner_check.update_docs(doc) == ["kshot"]
+    assert doc.read_text() == ("intro\n<!-- ladder:kshot -->\n| kshot table |\n"
+                               "<!-- /ladder:kshot -->\nend\n")
+    assert learner_check.update_docs(doc) == []
 
 
 @pytest.mark.parametrize("method", ["oracle", "kshot", "none"])

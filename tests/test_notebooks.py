@@ -110,9 +110,11 @@ def test_failing_notebook_stops_with_the_cell_error_and_the_executed_copy(tmp_pa
     assert str(tmp_path / "executed" / "nav2d_bad.ipynb") in err
 
 
-def test_long_reproduction_trains_only_the_mujoco_benchmarks_then_draws(tmp_path):
-    """The long preset exists for the MuJoCo benchmarks only: no bias or nav2d notebook."""
-    jobs = reproduce.plan("long", tmp_path, tmp_path / "figures")
+@pytest.mark.parametrize("preset", ["long", "strong"])
+def test_long_reproduction_trains_only_the_mujoco_benchmarks_then_draws(tmp_path, preset):
+    """The long and strong presets exist for the MuJoCo benchmarks only: no bias or nav2d
+    notebook."""
+    jobs = reproduce.plan(preset, tmp_path, tmp_path / "figures")
     assert [j.name for j in jobs] == ["mujoco_cheetah_dir", "mujoco_cheetah_vel",
                                       "mujoco_ant_dir", "figures"]
-    assert all(j.parameters["preset"] == "long" for j in jobs)
+    assert all(j.parameters["preset"] == preset for j in jobs)
