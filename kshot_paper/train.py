@@ -26,7 +26,12 @@ from pathlib import Path
 from sacred.observers import FileStorageObserver
 from tqdm.auto import tqdm
 
-from kshot_paper.checkpoint import load_checkpoint, remove_stale_temps, save_checkpoint
+from kshot_paper.checkpoint import (
+    CheckpointLock,
+    load_checkpoint,
+    remove_stale_temps,
+    save_checkpoint,
+)
 from kshot_paper.config import ex
 from kshot_paper.trainer import KShotTrainer
 
@@ -82,11 +87,17 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+#: signals that arrived while sacred set a run up or wrote its final record (command line)
+_deferred: list[int] = []
+
+
 @contextlib.contextmanager
 def interrupted_by_signals():
     """SIGTERM and SIGINT raise :class:`Terminated` while training, so that the run is recorded
     INTERRUPTED (a killed checkpoint write removes its temp file; the last checkpoint stays).
-    SIGINT too, since a shell starts background jobs with SIGINT ignored."""
+    SIGINT too, since a shell starts background jobs with SIGINT ignored. One that arrived
+    before training began (:func:`deferring_signals`) stops the run here, before any work."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -94,9 +105,30 @@ def interrupted_by_signals():
     def stop(signum, frame):
         raise Terminated(signum)
 
-    previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    previous = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
     try:
+        if _deferred:
+            raise Terminated(_deferred.pop(0))
         yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+@contextlib.contextmanager
+def deferring_signals():
+    """Around the whole command: SIGTERM and SIGINT are held back while sacred creates the run
+    and while it writes the final record (where the default action would kill the process and
+    leave a record RUNNING for good); training itself is interrupted at once
+    (:func:`interrupted_by_signals`). A signal held back stops the run before training, or
+    ends the command with 128 + its number once the record is final."""
+    def hold(signum, frame):
+        _deferred.append(signum)
+
+    previous = {s: signal.signal(s, hold) for s in STOP_SIGNALS}
+    _deferred.clear()
+    try:
+        yield _deferred
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -112,10 +144,22 @@ def _train(cfg: dict, run) -> float:
     cfg = dict(cfg)
     trainer = KShotTrainer(cfg)  # validates the config before any work
     ckpt_dir = cfg["checkpoint_dir"] or observer_dir(run)
-    resume_state = load_checkpoint(cfg["resume"], cfg) if cfg["resume"] else None
-    if resume_state is not None:
-        remove_stale_temps(Path(cfg["resume"]).parent if Path(cfg["resume"]).is_file()
-                           else cfg["resume"])
+    with contextlib.ExitStack() as held:
+        if ckpt_dir:  # one writer per checkpoint folder, for the run's whole life
+            held.enter_context(CheckpointLock(ckpt_dir))
+        return _train_locked(cfg, run, trainer, ckpt_dir)
+
+
+def _train_locked(cfg: dict, run, trainer: KShotTrainer, ckpt_dir) -> float:
+    resume_state = None
+    if cfg["resume"]:
+        source = (Path(cfg["resume"]).parent if Path(cfg["resume"]).is_file()
+                  else Path(cfg["resume"]))
+        own = ckpt_dir is not None and source.resolve() == Path(ckpt_dir).resolve()
+        # refused while the source run still writes there (its lock)
+        with contextlib.nullcontext() if own or not source.is_dir() else CheckpointLock(source):
+            resume_state = load_checkpoint(cfg["resume"], cfg)
+            remove_stale_temps(source)
     run.info["code"] = code_version()
     cpu_start = time.process_time()
     log = MetricLog(run)
@@ -131,6 +175,9 @@ def _train(cfg: dict, run) -> float:
                desc=f"{cfg['benchmark']}/{cfg['method']}/{cfg['adaptation']} seed={cfg['seed']}")
     last_eval: dict[str, float] = {}
     trajectories: list[dict] = []
+    if resume_state is not None and "final_eval" in resume_state:  # resumed after its end
+        last_eval = resume_state["final_eval"]["metrics"]
+        trajectories = resume_state["final_eval"]["trajectories"]
 
     def finished() -> bool:  # the iteration cap, or the env-step budget when one is set
         return trainer.iteration >= n_it or (by_steps and trainer.env_steps >= max_steps)
@@ -143,8 +190,10 @@ def _train(cfg: dict, run) -> float:
             last_eval, trajectories = trainer.evaluate()
             log.log(last_eval, trainer.env_steps)
         if ckpt_dir and (trainer.iteration % cfg["checkpoint_every"] == 0 or done):
-            save_checkpoint(ckpt_dir, {"trainer": trainer.state_dict(), "config": cfg,
-                                       "metrics": log.history})
+            state = {"trainer": trainer.state_dict(), "config": cfg, "metrics": log.history}
+            if done:  # a resume from here reports this evaluation instead of drawing anew
+                state["final_eval"] = {"metrics": last_eval, "trajectories": trajectories}
+            save_checkpoint(ckpt_dir, state)
         bar.set_postfix(env_steps=trainer.env_steps,
                         test_return=round(last_eval.get("test/return", float("nan")), 2))
         bar.update(trainer.env_steps - bar.n if by_steps else 1)
@@ -216,12 +265,18 @@ def cli(argv: list[str]) -> None:
         raise SystemExit(2)
     if not any(a.split("=")[0] in OBSERVER_FLAGS for a in argv[1:]):
         ex.observers.append(FileStorageObserver("runs"))
-    try:
-        ex.run_commandline(argv)
-    except KeyboardInterrupt as err:  # recorded INTERRUPTED; the last checkpoint resumes it
-        print(f"interrupted ({err or 'KeyboardInterrupt'}); continue with resume=<run dir>",
-              file=sys.stderr)
-        sys.exit(128 + getattr(err, "signum", signal.SIGINT))
+    with deferring_signals() as held:
+        try:
+            ex.run_commandline(argv)
+        except KeyboardInterrupt as err:  # recorded INTERRUPTED; the last checkpoint resumes it
+            print(f"interrupted ({err or 'KeyboardInterrupt'}); continue with resume=<run dir>",
+                  file=sys.stderr)
+            sys.exit(128 + getattr(err, "signum", signal.SIGINT))
+        if held:  # it arrived while sacred wrote the final record: the run is complete
+            name = signal.Signals(held[0]).name
+            print(f"{name} arrived as the run finished; its record is complete",
+                  file=sys.stderr)
+            sys.exit(128 + held[0])
 
 
 if __name__ == "__main__":

@@ -188,3 +188,106 @@ def test_a_stale_temp_file_is_removed_at_the_next_save(tmp_path):
     stale.write_bytes(b"")
     save_checkpoint(tmp_path, {"trainer": {}, "config": {}})
     assert sorted(p.name for p in tmp_path.iterdir()) == [checkpoint.CHECKPOINT_NAME]
+
+
+# -- one writer per checkpoint folder, checksummed checkpoints, a resume at the end ------------
+
+def test_a_second_run_on_a_live_checkpoint_folder_is_refused_and_touches_nothing(tmp_path):
+    """Run A (a command-line run) pauses inside a checkpoint write in folder ck; run B, given
+    the same checkpoint_dir, fails before any work naming A, and A's temp file and checkpoint
+    are as A left them (before the lock, B's first save deleted A's live temp file)."""
+    ck, marker = tmp_path / "ck", tmp_path / "paused"
+    env = {**os.environ, checkpoint.PAUSE_ENV: f"2:{marker}"}
+    args = [f"{k}={v}" for k, v in {**ARGS, "checkpoint_dir": str(ck)}.items()]
+    proc = subprocess.Popen([sys.executable, "-m", "kshot_paper.train", "-l", "ERROR", "-F",
+                             str(tmp_path / "a"), "with", "nav2d", "smoke", *args],
+                            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not marker.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        assert marker.exists()
+        live = sorted(ck.glob(checkpoint.TEMP_PATTERN))
+        before = (ck / checkpoint.CHECKPOINT_NAME).read_bytes()
+        assert len(live) == 1
+        run_dir, error = observed(tmp_path / "b", checkpoint_dir=str(ck), seed=6)
+        assert isinstance(error, CheckpointError)
+        assert f"checkpoint folder {ck} is in use by another run (pid {proc.pid}" in str(error)
+        assert status(run_dir) == "FAILED"
+        assert sorted(ck.glob(checkpoint.TEMP_PATTERN)) == live
+        assert (ck / checkpoint.CHECKPOINT_NAME).read_bytes() == before
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    finally:
+        proc.kill()
+        proc.wait()
+    # once A has ended, its folder is free again: B resumes from it
+    resumed, error = observed(tmp_path / "c", resume=str(ck))
+    assert error is None and status(resumed) == "COMPLETED"
+
+
+def test_a_resume_while_its_source_run_still_writes_is_refused(tmp_path):
+    source, _ = observed(tmp_path / "runs", n_iterations=1)
+    with checkpoint.CheckpointLock(source):
+        run_dir, error = observed(tmp_path / "resumed", resume=str(source), n_iterations=1)
+    assert isinstance(error, CheckpointError) and "is in use by another run" in str(error)
+    assert status(run_dir) == "FAILED"
+
+
+def test_resuming_from_the_final_checkpoint_changes_nothing(tmp_path):
+    """The last checkpoint carries the final evaluation: a resume from it reports that
+    evaluation instead of drawing a new one with a later random state."""
+    run_dir, error = observed(tmp_path / "runs")
+    assert error is None
+    resumed, error = observed(tmp_path / "resumed", resume=str(run_dir))
+    assert error is None and status(resumed) == "COMPLETED"
+    info = [json.loads((d / "info.json").read_text()) for d in (run_dir, resumed)]
+    assert info[1]["final_eval"] == info[0]["final_eval"]
+    trajectories = [(d / "eval_trajectories.json").read_text() for d in (run_dir, resumed)]
+    assert trajectories[1] == trajectories[0]
+    assert metrics(resumed) == metrics(run_dir)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_checkpoint_with_overwritten_bytes_is_refused_by_name(tmp_path, seed):
+    """50 random bytes overwritten anywhere (the checksum included): refused, never loaded
+    (before the checksum, 3 of 6 such files loaded silently)."""
+    import numpy as np
+
+    save_checkpoint(tmp_path, {"trainer": {"w": torch.arange(20_000.0)}, "config": {"a": 1}})
+    path = tmp_path / checkpoint.CHECKPOINT_NAME
+    data = bytearray(path.read_bytes())
+    rng = np.random.default_rng(seed)
+    at = len(data) - 60 if seed == 5 else int(rng.integers(0, len(data) - 50))
+    data[at:at + 50] = rng.integers(0, 256, 50, dtype=np.uint8).tobytes()
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=f"checkpoint {path} is corrupt"):
+        checkpoint.load_checkpoint(tmp_path)
+
+
+def test_a_cut_short_checkpoint_is_refused_and_one_without_a_checksum_still_loads(tmp_path):
+    save_checkpoint(tmp_path, {"trainer": {"w": torch.ones(3)}, "config": {}})
+    path = tmp_path / checkpoint.CHECKPOINT_NAME
+    path.write_bytes(path.read_bytes()[:-200])
+    with pytest.raises(CheckpointError, match="no checksum at its end"):
+        checkpoint.load_checkpoint(tmp_path)
+    torch.save({"trainer": {"w": torch.ones(3)}, "config": {}}, path)  # the older format
+    assert checkpoint.load_checkpoint(tmp_path)["trainer"]["w"].tolist() == [1.0, 1.0, 1.0]
+
+
+def test_a_signal_while_sacred_sets_up_or_finishes_is_held_back(tmp_path):
+    """Outside training SIGTERM does not kill the command (which would leave a RUNNING
+    record): it is held, and stops the run at the start of training, before any work."""
+    from kshot_paper import train
+
+    with train.deferring_signals() as held:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert held == [signal.SIGTERM]
+        with pytest.raises(train.Terminated, match="SIGTERM"):
+            with train.interrupted_by_signals():
+                raise AssertionError("training must not start")
+        assert held == []
+        os.kill(os.getpid(), signal.SIGINT)
+        assert held == [signal.SIGINT]
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
