@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from kshot_paper.records import Record, load_records, off_preset_step_size
+from kshot_paper.records import Record, load_records, off_preset_step_size, unique_configs
 
 PEARL_CSV = Path(__file__).with_name("data") / "pearl_x35f.csv"
 PEARL_LABEL = "PEARL (reimplementation x35f/meta_rl, 1 seed)"
@@ -50,7 +50,7 @@ def budget_table(records: list[Record], budgets=BUDGETS,
     """One row per method: mean ± std over seeds of ``metric`` at each budget (interpolated
     between a run's evaluations), the per-seed values, and PEARL's value at the same steps."""
     rows: dict[str, dict] = {}
-    for rec in records:
+    for rec in unique_configs(records):
         row = rows.setdefault(rec.label, {"method": rec.label, "seeds": []})
         row["seeds"].append(rec.config.get("seed"))
         for b in budgets:
@@ -120,12 +120,13 @@ def readme_rows(benchmark: str, records: list[Record], budgets=BUDGETS) -> list[
     mean ± std over seeds at each budget and, for a method that adapts, θ's own return (no
     step) at the last budget; then PEARL's row. Empty when there is no record."""
     groups: dict[tuple[int, float], list[Record]] = {}
-    for rec in records:
+    for rec in unique_configs(records):
         groups.setdefault(_row_key(rec.config), []).append(rec)
     rows = []
     for key in sorted(groups):
         recs = groups[key]
-        cells = [benchmark, _row_label(recs[0].config, len(recs))]
+        n = sum(1 for r in recs if len(r.metric("test/return")))  # seeds that give a value
+        cells = [benchmark, _row_label(recs[0].config, n)]
         for b in budgets:
             cells.append(_mean_std(np.array([_at(r, "test/return", b) for r in recs])))
         adapts = _method_key(recs[0].config)[1] in ("reparam", "score")

@@ -317,7 +317,7 @@ def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("rec
 
     from kshot_paper.budgets import at_steps
     from kshot_paper.config import resolved_config
-    from kshot_paper.records import load_records
+    from kshot_paper.records import load_records, unique_configs
 
     named = [benchmark, "long"] + ([method] if method in ("oracle", "random") else [])
     base = resolved_config(named, {"adaptation": "none"} if method == "none" else {})
@@ -328,7 +328,7 @@ def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("rec
              if "algo" in r.config or (r.config.get("method") == match["method"]
                                        and r.config.get("adaptation") == base["adaptation"])]
     groups: dict[tuple, list] = {}
-    for rec in recs:
+    for rec in unique_configs(recs):
         groups.setdefault(rung_key(rec, base), []).append(rec)
     rows = []
     for key, rs in groups.items():

@@ -9,8 +9,11 @@ sacred's ``_sources`` copies or a checkpoint; :func:`publish` copies a run witho
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
+import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,6 +123,8 @@ def load_record(run_dir: str | Path, strict: bool = True) -> Record:
     trajectories = _read_json(run_dir / "eval_trajectories.json", strict)
     broken = any(v is BROKEN for v in (run, info, metrics, trajectories))
     run = run if isinstance(run, dict) else {}
+    # sacred writes metrics.json before it marks a run COMPLETED: without it the copy was cut
+    broken = broken or (run.get("status") == "COMPLETED" and metrics is None)
     if info is None:
         info = run.get("info", {})
     info = info if isinstance(info, dict) else {}
@@ -141,26 +146,64 @@ def publish(run_dir: str | Path, dest: str | Path, trajectories: bool = True) ->
     without sacred's ``_sources`` copies (``info.json`` names the commit) or the checkpoint, and
     with every absolute path of this machine cut to its last part (a run folder's name);
     ``trajectories=False`` also leaves out ``eval_trajectories.json`` (no MuJoCo figure or table
-    reads it). Refuses a ``dest`` that already holds files."""
+    reads it).
+
+    The copy is written into a hidden sibling folder and renamed to ``dest`` in one step, so a
+    full disk or a kill midway leaves no record at ``dest`` (the hidden folder a killed copy
+    leaves is removed by the next publish, and :func:`load_records` never reads one). Refuses
+    a ``dest`` that holds a complete record; an incomplete one (cut by a publish of older code)
+    is moved aside to a hidden ``.<name>.unfinished-<time>`` folder, not deleted."""
     src, dest = Path(run_dir), Path(dest)
     load_record(src)  # a sacred record, or FileNotFoundError naming what is missing
     if dest.exists() and any(dest.iterdir()):
-        raise FileExistsError(f"{dest} is not empty: nothing copied")
-    dest.mkdir(parents=True, exist_ok=True)
-    for name in RECORD_FILES:
-        if not (src / name).exists() or (not trajectories and name == "eval_trajectories.json"):
-            continue
-        if name in ("config.json", "info.json", "run.json"):
-            data = _without_machine_paths(json.loads((src / name).read_text()))
-            if name == "run.json":  # the sources keep their names and md5s
-                data.get("experiment", {}).pop("base_dir", None)
-                data["artifacts"] = [a for a in data.get("artifacts", [])
-                                     if a in RECORD_FILES and (src / a).exists()
-                                     and (trajectories or a != "eval_trajectories.json")]
-            (dest / name).write_text(json.dumps(data, indent=2, sort_keys=True))
-        else:
-            shutil.copy2(src / name, dest / name)
+        if _complete(dest):
+            raise FileExistsError(f"{dest} is not empty: nothing copied")
+        dest.rename(dest.with_name(f".{dest.name}.unfinished-{time.strftime('%Y%m%dT%H%M%S')}"))
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    for stale in dest.parent.glob(f".{dest.name}.publishing-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.publishing-", dir=dest.parent))
+    try:
+        for name in RECORD_FILES:
+            if not (src / name).exists() or (not trajectories
+                                             and name == "eval_trajectories.json"):
+                continue
+            if name in ("config.json", "info.json", "run.json"):
+                data = _without_machine_paths(json.loads((src / name).read_text()))
+                if name == "run.json":  # the sources keep their names and md5s
+                    data.get("experiment", {}).pop("base_dir", None)
+                    data["artifacts"] = [a for a in data.get("artifacts", [])
+                                         if a in RECORD_FILES and (src / a).exists()
+                                         and (trajectories or a != "eval_trajectories.json")]
+                _write_synced(tmp / name, json.dumps(data, indent=2, sort_keys=True).encode())
+            else:
+                shutil.copy2(src / name, tmp / name)
+                _write_synced(tmp / name, None)
+        tmp.chmod(0o755)  # mkdtemp's 0o700 would follow the folder into the repository
+        if dest.exists():
+            dest.rmdir()  # empty: checked above
+        os.rename(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return dest
+
+
+def _write_synced(path: Path, data: bytes | None) -> None:
+    """Write ``data`` to ``path`` (None: keep what is there) and flush it to the disk."""
+    with open(path, "r+b" if data is None else "wb") as f:
+        if data is not None:
+            f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _complete(run_dir: Path) -> bool:
+    try:
+        rec = load_record(run_dir, strict=False)
+    except (FileNotFoundError, ValueError):
+        return False
+    return rec.status not in (BROKEN, "UNKNOWN")
 
 
 _ABSOLUTE_PATH = re.compile(r"(?<![\w.])/(?:[^\s'\"/]+/)+([^\s'\"/]+)")
@@ -185,7 +228,9 @@ def load_records(root: str | Path, status: str | None = "COMPLETED", **match) ->
     listed with ``status=None``, never taken for a COMPLETED run."""
     out = []
     for cfg_path in sorted(Path(root).rglob("config.json")):
-        if not (cfg_path.parent / "run.json").exists():
+        # a hidden folder is a publish in progress (or killed), or a record moved aside
+        hidden = any(p.startswith(".") for p in cfg_path.relative_to(root).parts[:-1])
+        if hidden or not (cfg_path.parent / "run.json").exists():
             continue
         rec = load_record(cfg_path.parent, strict=False)
         if status is not None and rec.status != status:
@@ -193,6 +238,33 @@ def load_records(root: str | Path, status: str | None = "COMPLETED", **match) ->
         if matches(rec.config, **match):
             out.append(rec)
     return out
+
+
+class DuplicateRecordsWarning(UserWarning):
+    """Two or more COMPLETED records of one config (a run resumed twice, say) were counted
+    once."""
+
+
+def unique_configs(recs: list[Record]) -> list[Record]:
+    """``recs`` with one record per config (the first, in the given order): a table counts a
+    seed once however many records it has. The keys a resume may change (``resume``,
+    ``checkpoint_dir``, ...) are not part of the config here. Warns naming what it drops."""
+    from kshot_paper.checkpoint import RESUMABLE_DIFFERENCES, _norm
+
+    seen: dict[tuple, Record] = {}
+    dropped: list[str] = []
+    for rec in recs:
+        key = _norm({k: v for k, v in rec.config.items() if k not in RESUMABLE_DIFFERENCES})
+        if key in seen:
+            dropped.append(f"{rec.path} (the config of {seen[key].path})")
+        else:
+            seen[key] = rec
+    if dropped:
+        import warnings
+
+        warnings.warn(f"{len(dropped)} duplicate record(s) counted once: " + "; ".join(dropped),
+                      DuplicateRecordsWarning, stacklevel=2)
+    return list(seen.values())
 
 
 def matches(config: dict, **match) -> bool:

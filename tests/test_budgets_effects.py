@@ -163,6 +163,35 @@ def test_runs_at_another_step_size_get_their_own_effect_row_and_theta_line():
     assert [ln.get_label() for ln in theta] == ["K-shot, β = 0.1: θ before the step"]
 
 
+def test_two_records_of_one_config_are_one_seed_and_the_table_says_so():
+    """A run resumed twice leaves two COMPLETED records of one config: counted once, with a
+    warning naming both; a record without the metric does not count towards ×n."""
+    from kshot_paper.records import DuplicateRecordsWarning
+
+    steps = [0, 250_000, 500_000]
+
+    def run(seed, values):
+        rec = fake_record("kshot", "reparam", seed, steps[:len(values)], values)
+        rec.config.update(preset="long", inner_lr=config.preset_inner_lr("cheetah_dir", "long",
+                                                                        "reparam"))
+        return rec
+
+    first, twin, other = run(1, [0.0, 200.0, 400.0]), run(1, [0.0, 300.0, 900.0]), \
+        run(2, [0.0, 400.0, 800.0])
+    twin.path = Path("resumed-again")
+    twin.config["resume"] = "somewhere/1"  # a resume's own keys do not make it another seed
+    with pytest.warns(DuplicateRecordsWarning, match="1 duplicate record.*resumed-again"):
+        rows = budgets.readme_rows("cheetah_dir", [first, twin, other])
+    assert rows[0][1].endswith("×2") and rows[0][4] == "600 ± 283"  # 400 and 800, not 900
+    with pytest.warns(DuplicateRecordsWarning):
+        table = budgets.budget_table([first, twin, other])
+    assert table.iloc[0]["seeds"] == 2
+    empty = run(3, [0.0])
+    empty.metrics = empty.metrics.iloc[0:0]  # a record whose metrics were lost
+    rows = budgets.readme_rows("cheetah_dir", [first, other, empty])
+    assert rows[0][1].endswith("×2")  # was ×3 over two values
+
+
 def test_readme_rows_keep_step_sizes_apart_and_give_theta_only_where_a_step_is_taken():
     steps = [0, 250_000, 500_000]
     now = config.preset_inner_lr("cheetah_dir", "long", "reparam")

@@ -31,6 +31,81 @@ def test_published_record_has_no_sources_or_checkpoint_and_reads_the_same(record
         records.publish(src.path, dest)
 
 
+def test_a_full_disk_while_publishing_leaves_no_record_and_nothing_half_written(record_dir,
+                                                                              tmp_path):
+    """A file-size limit below metrics.json's size (as a full disk would, EFBIG for ENOSPC),
+    in a subprocess: the publish fails, ``dest`` does not exist and no temp folder is left
+    (before, a COMPLETED record without metrics stayed there, which every sweep then skipped)."""
+    import subprocess
+    import sys
+
+    root, _ = record_dir
+    (src,) = records.load_records(root)
+    limit = (src.path / "metrics.json").stat().st_size // 2
+    assert (src.path / "run.json").stat().st_size < limit
+    code = ("import resource, signal, sys\n"
+            "from kshot_paper import records\n"
+            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+            f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))\n"
+            "try:\n"
+            f"    records.publish({str(src.path)!r}, {str(tmp_path / 'pub' / '1')!r})\n"
+            "except OSError as err:\n"
+            "    sys.exit(f'OSError {err.errno}')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 1 and "OSError 27" in out.stderr  # EFBIG
+    assert list((tmp_path / "pub").iterdir()) == []
+    assert records.load_records(tmp_path / "pub", status=None) == []
+
+
+def test_a_publish_killed_midway_leaves_no_record_and_the_next_one_completes(record_dir,
+                                                                             tmp_path,
+                                                                             monkeypatch):
+    root, _ = record_dir
+    (src,) = records.load_records(root)
+    real_copy = records.shutil.copy2
+
+    def killed_at_metrics(a, b, *args, **kw):
+        if Path(a).name == "metrics.json":
+            Path(b).write_bytes(b'{"test/ret')  # part of it, then the kill
+            raise KeyboardInterrupt
+        return real_copy(a, b, *args, **kw)
+
+    monkeypatch.setattr(records.shutil, "copy2", killed_at_metrics)
+    with pytest.raises(KeyboardInterrupt):
+        records.publish(src.path, tmp_path / "pub" / "1")
+    monkeypatch.undo()
+    assert list((tmp_path / "pub").iterdir()) == []
+    # a SIGKILL leaves its hidden folder: never read as a record, removed by the next publish
+    stale = tmp_path / "pub" / ".1.publishing-killed"
+    stale.mkdir()
+    for name in ("config.json", "run.json"):
+        (stale / name).write_text((src.path / name).read_text())
+    assert records.load_records(tmp_path / "pub", status=None) == []
+    dest = records.publish(src.path, tmp_path / "pub" / "1")
+    assert sorted(p.name for p in (tmp_path / "pub").iterdir()) == ["1"]
+    assert records.load_record(dest).status == "COMPLETED"
+
+
+def test_an_incomplete_published_record_is_moved_aside_not_counted_or_lost(record_dir,
+                                                                          tmp_path):
+    """A COMPLETED run.json without metrics.json (what a cut copy of older code left) reads
+    as BROKEN, never as done; publishing over it keeps it in a hidden folder."""
+    root, _ = record_dir
+    (src,) = records.load_records(root)
+    cut = tmp_path / "pub" / "1"
+    cut.mkdir(parents=True)
+    for name in ("config.json", "run.json", "info.json"):
+        (cut / name).write_text((src.path / name).read_text())
+    assert records.load_record(cut, strict=False).status == records.BROKEN
+    assert records.load_records(tmp_path / "pub") == []
+    records.publish(src.path, cut)
+    assert records.load_record(cut).status == "COMPLETED"
+    (aside,) = [p for p in (tmp_path / "pub").iterdir() if p.name != "1"]
+    assert aside.name.startswith(".1.unfinished-")
+    assert sorted(p.name for p in aside.iterdir()) == ["config.json", "info.json", "run.json"]
+
+
 def test_records_cli_on_a_missing_or_empty_folder_exits_2_with_a_message(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         records.main([str(tmp_path / "nonexistent")])
