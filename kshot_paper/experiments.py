@@ -797,6 +797,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     methods = _method_counts(args.methods) if args.methods else default_methods(args.preset)
     updates = tuple(sorted(_config_updates(args.set).items()))
+    fixed = sorted(k for k, _ in updates if k in ("seed", "method", "benchmark", "preset"))
+    if fixed:  # each spec sets these itself: one value for all would train one run N times
+        ap.error(f"--set {fixed[0]}=... is not allowed: a sweep's runs take their benchmark "
+                 "and preset from --benchmark/--preset and their method and seeds from "
+                 "NAME=SEEDS (e.g. kshot=3 trains seeds 1, 2 and 3)")
     store = Path(args.store or Path("runs") / args.preset / args.benchmark)
     if args.preset not in PRESETS[args.benchmark]:
         ap.error(f"--preset {args.preset!r} is not allowed with --benchmark {args.benchmark!r}; "

@@ -94,6 +94,8 @@ def _read_json(path: Path, strict: bool):
     the file when ``strict``, else gives the sentinel ``BROKEN``."""
     if not path.exists():
         return None
+    if not path.is_file():
+        raise MalformedRecordError(f"{path} is not a file")
     try:
         return json.loads(path.read_text())
     except ValueError as err:
@@ -102,6 +104,34 @@ def _read_json(path: Path, strict: bool):
                              f"while sacred rewrote it; its checkpoint, if any, still resumes "
                              f"it") from err
         return BROKEN
+
+
+class MalformedRecordError(ValueError):
+    """A record's file parses but does not hold what sacred writes (the wrong JSON type,
+    unequal steps and values, a folder where a file belongs)."""
+
+
+class SkippedRecordWarning(UserWarning):
+    """:func:`load_records` left out a malformed record, named in the message."""
+
+
+def _check_shapes(run_dir: Path, config, run, info, metrics) -> None:
+    """Raise :class:`MalformedRecordError` naming the file whose content is not a record's."""
+    for name, value in (("config.json", config), ("run.json", run), ("info.json", info),
+                        ("metrics.json", metrics)):
+        if value is not None and value is not BROKEN and not isinstance(value, dict):
+            raise MalformedRecordError(f"{run_dir / name} holds a JSON {type(value).__name__}"
+                                       " where a record has an object")
+    for key, m in (metrics if isinstance(metrics, dict) else {}).items():
+        ok = (isinstance(m, dict) and isinstance(m.get("steps"), list)
+              and isinstance(m.get("values"), list) and len(m["steps"]) == len(m["values"]))
+        if not ok:
+            raise MalformedRecordError(f"{run_dir / 'metrics.json'}: metric {key!r} does not "
+                                       "hold equally long lists 'steps' and 'values'")
+    for source in (info, (run or {}).get("info") if isinstance(run, dict) else None):
+        if isinstance(source, dict) and not isinstance(source.get("final_eval", {}), dict):
+            raise MalformedRecordError(f"{run_dir}: final_eval is a "
+                                       f"{type(source['final_eval']).__name__}, not an object")
 
 
 def load_record(run_dir: str | Path, strict: bool = True) -> Record:
@@ -121,6 +151,7 @@ def load_record(run_dir: str | Path, strict: bool = True) -> Record:
     info = _read_json(run_dir / "info.json", strict)
     metrics = _read_json(run_dir / "metrics.json", strict)
     trajectories = _read_json(run_dir / "eval_trajectories.json", strict)
+    _check_shapes(run_dir, config, run, info, metrics)
     broken = any(v is BROKEN for v in (run, info, metrics, trajectories))
     run = run if isinstance(run, dict) else {}
     # sacred writes metrics.json before it marks a run COMPLETED: without it the copy was cut
@@ -225,14 +256,23 @@ def load_records(root: str | Path, status: str | None = "COMPLETED", **match) ->
     """All runs under ``root`` (searched recursively) whose config matches ``match``.
 
     A run folder with truncated JSON (killed mid-write) is read with status :data:`BROKEN`:
-    listed with ``status=None``, never taken for a COMPLETED run."""
+    listed with ``status=None``, never taken for a COMPLETED run. A malformed one (see
+    :class:`MalformedRecordError`) is left out with a :class:`SkippedRecordWarning` naming it,
+    so one bad folder does not stop a table of the whole tree."""
     out = []
     for cfg_path in sorted(Path(root).rglob("config.json")):
         # a hidden folder is a publish in progress (or killed), or a record moved aside
         hidden = any(p.startswith(".") for p in cfg_path.relative_to(root).parts[:-1])
         if hidden or not (cfg_path.parent / "run.json").exists():
             continue
-        rec = load_record(cfg_path.parent, strict=False)
+        try:
+            rec = load_record(cfg_path.parent, strict=False)
+        except (ValueError, OSError) as err:  # a malformed or unreadable config.json too
+            import warnings
+
+            warnings.warn(f"skipped {cfg_path.parent}: {err}", SkippedRecordWarning,
+                          stacklevel=2)
+            continue
         if status is not None and rec.status != status:
             continue
         if matches(rec.config, **match):

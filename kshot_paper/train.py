@@ -222,7 +222,9 @@ def _save_trajectories(run, ckpt_dir, trajectories) -> None:
 
 
 @ex.main
-def main(_config, _run):
+def main(_config, _run, env_kwargs):
+    # env_kwargs is named so that sacred counts the keys a user adds to it as used (without
+    # it, env_kwargs={'close_loophole': True} is refused with sacred's ConfigAddedError)
     return run_training(_config, _run)
 
 

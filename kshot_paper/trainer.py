@@ -23,9 +23,11 @@ from __future__ import annotations
 import copy
 import difflib
 import math
+import os
 import random as pyrandom
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -103,7 +105,7 @@ def _number_in(low: float, high: float = math.inf) -> Rule:
 _FLAG = Rule("it must be true or false", lambda v: isinstance(v, bool))
 _PATH = Rule("give a path (a string) or None", lambda v: v is None or (isinstance(v, str) and v))
 PRESET_NAMES = ("smoke", "quick", "paper", "long", "strong")
-SEED_LIMIT = 2**63  # numpy's and torch's generators take seeds in [0, 2**63)
+SEED_LIMIT = 2**32  # sacred seeds numpy's global generator, which takes [0, 2**32)
 
 # Every key of the sacred config (kshot_paper/config.py) and what it allows; validate_config
 # walks this table, and a test keeps it and the config's keys in step.
@@ -112,7 +114,7 @@ CONFIG_RULES: dict[str, Rule] = {
     "preset": Rule(f"choose one of {list(PRESET_NAMES)}, or None (Algorithm 1 as printed at "
                    "the default sizes)", lambda v: v is None or (isinstance(v, str)
                                                               and v in PRESET_NAMES)),
-    "seed": Rule("it must be an integer in [0, 2**63 - 1]",
+    "seed": Rule("it must be an integer in [0, 2**32 - 1]",
                  lambda v: _integer(v) and 0 <= v < SEED_LIMIT),
     "method": _choice("kshot", "oracle", "random"),
     "adaptation": _choice("reparam", "score", "none"),
@@ -170,10 +172,87 @@ def validate_config(cfg: dict) -> None:
     for key, rule in CONFIG_RULES.items():
         if key in cfg and not rule.ok(cfg[key]):
             raise config_error(key, cfg[key])
+    if cfg["env_kwargs"]:
+        check_env_kwargs(cfg["benchmark"], cfg["env_kwargs"])
     if cfg["method"] != "kshot" and cfg["adaptation"] != "none":
         raise ConfigError(f"adaptation={cfg['adaptation']!r} is not allowed with "
                           f"method={cfg['method']!r}; the references use adaptation='none'",
                           "adaptation")
+
+
+def check_env_kwargs(benchmark: str, kwargs: dict) -> None:
+    """Refuse an ``env_kwargs`` key the benchmark's environment does not take, naming the
+    ones it does (``horizon`` is the config's own key)."""
+    import importlib
+    import inspect
+
+    module, _, name = BENCHMARKS[benchmark].entry_point.partition(":")
+    params = inspect.signature(getattr(importlib.import_module(module), name)).parameters
+    takes = sorted(p for p, v in params.items() if p != "horizon"
+                   and v.kind in (v.POSITIONAL_OR_KEYWORD, v.KEYWORD_ONLY))
+    unknown = sorted(set(kwargs) - set(takes))
+    if unknown or "horizon" in kwargs:
+        raise ConfigError(f"env_kwargs={kwargs!r} is not allowed; {benchmark}'s environment "
+                          f"takes {takes} (the episode length is the config's horizon)",
+                          "env_kwargs")
+
+
+def memory_estimate(cfg: dict, obs_dim: int, act_dim: int, task_dim: int) -> dict[str, float]:
+    """Bytes the config's sizes will need at most, per part (named by the keys that size it):
+    the replay buffer once full, the networks with their gradients and Adam's two moments, the
+    environments, and one critic batch's activations. Rough (within a small factor), meant to
+    refuse sizes that cannot fit before anything is allocated, not to predict a run's peak."""
+    max_len = (cfg["trials"] + 1) * cfg["horizon"]
+    per_slot = (2 * obs_dim + act_dim + 1) * 4 + 3
+    widths = list(cfg["hidden"])
+    ctx = cfg["context_dim"]
+
+    def mlp(n_in: int, n_out: int) -> int:
+        sizes = [n_in, *widths, n_out]
+        return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+
+    embed = cfg["embed_dim"]
+    params = (mlp(obs_dim + ctx, 2 * act_dim)  # π
+              + (2 + 2 * cfg["twin_q"]) * mlp(obs_dim + ctx + act_dim, 1)  # Q (and target)
+              + 2 * mlp(obs_dim + ctx, 1)  # V and V̂
+              + 2 * (embed * (2 * obs_dim + act_dim + 1) + 4 * ctx * (embed + ctx)))  # φ, φ̂
+    rows = cfg["batch_transitions"] or cfg["batch_sequences"] * max_len
+    env_bytes = 2**21 if cfg["benchmark"] != "nav2d" else 2**14
+    env_rollout = env_bytes + max_len * per_slot * 4
+    return {
+        "replay_capacity × (trials + 1) × horizon (the replay buffer, full)":
+            cfg["replay_capacity"] * (max_len * per_slot + task_dim * 4),
+        "hidden, context_dim, embed_dim (the networks and Adam's state)": params * 4 * 4,
+        "n_tasks + n_eval_tasks (environments and their rollouts)":
+            (cfg["n_tasks"] + cfg["n_eval_tasks"]) * env_rollout,
+        "batch_sequences, batch_transitions, hidden (a critic batch's activations)":
+            cfg["batch_sequences"] * max_len * (per_slot + 8 * ctx)
+            + rows * sum(widths) * 4 * 16,
+    }
+
+
+def available_memory() -> float:
+    """Bytes this machine can still give (Linux's MemAvailable; else its physical memory)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def check_memory(cfg: dict, obs_dim: int, act_dim: int, task_dim: int) -> None:
+    """Refuse sizes whose :func:`memory_estimate` exceeds the memory available, naming the part
+    that needs the most and the keys that size it, before anything large is allocated."""
+    need = memory_estimate(cfg, obs_dim, act_dim, task_dim)
+    total, have = sum(need.values()), available_memory()
+    if total > have:
+        part = max(need, key=need.get)
+        key = part.split()[0].rstrip(",")
+        raise ConfigError(f"these sizes do not fit: they need about {total / 2**30:.3g} GiB, "
+                          f"{need[part] / 2**30:.3g} GiB of it for {part}, and this machine "
+                          f"has {have / 2**30:.3g} GiB available", key)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -253,7 +332,10 @@ class KShotTrainer:
         self.rngs = Rngs.from_seed(cfg["seed"])
         self.bench = BENCHMARKS[cfg["benchmark"]]
         self.train_tasks, self.test_tasks = meta_split(cfg["benchmark"])
-        self.envs = [self._make_env() for _ in range(cfg["n_tasks"])]
+        first = self._make_env()
+        check_memory(cfg, first.observation_space.shape[0] + cfg["sequence_clock"],
+                     first.action_space.shape[0], first.unwrapped.task_feature_dim)
+        self.envs = [first] + [self._make_env() for _ in range(cfg["n_tasks"] - 1)]
         self.eval_envs = [self._make_env() for _ in range(cfg["n_eval_tasks"])]
         env = self.envs[0]
         self.obs_dim = env.observation_space.shape[0] + cfg["sequence_clock"]

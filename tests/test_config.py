@@ -150,7 +150,7 @@ KIND = {
                     "flag"),
 }
 OTHER_BAD = {
-    "seed": [-1, 2**63, True, 1.5, "abc", None],
+    "seed": [-1, 2**32, 2**63, True, 1.5, "abc", None],
     "preset": ["bogus", "", 3, True, ["quick"]],  # None is allowed: Algorithm 1 as printed
     "device": ["gpu", "", None, True, 0],
     "max_env_steps": [0, -5, True, 2.5, "100"],
@@ -180,7 +180,7 @@ def test_a_bad_value_of_any_key_names_key_value_and_what_is_allowed(key, value):
 @pytest.mark.parametrize("key,value", [("max_env_steps", None), ("max_env_steps", 1),
                                        ("target_entropy", None), ("target_entropy", -1),
                                        ("gamma", 1), ("delta", 0), ("seed", 0),
-                                       ("seed", 2**63 - 1), ("hidden", (8,)),
+                                       ("seed", 2**32 - 1), ("hidden", (8,)),
                                        ("checkpoint_dir", "runs/x"), ("encoder_forget_bias", -2)])
 def test_good_values_pass(key, value):
     validate_config({**default_config(), key: value})
@@ -231,7 +231,54 @@ def test_the_command_line_prints_the_projects_error_for_a_bad_seed(tmp_path, cap
                             "smoke", "progress=False", "seed=abc"])
     assert stop.value.code == 1
     err = capsys.readouterr().err
-    assert "ConfigError: seed='abc' is not allowed; it must be an integer in [0, 2**63 - 1]" in err
+    assert "ConfigError: seed='abc' is not allowed; it must be an integer in [0, 2**32 - 1]" in err
     assert "AssertionError" not in err
     record = json.loads(next(tmp_path.glob("[0-9]*/run.json")).read_text())
     assert record["status"] == "FAILED"
+
+
+def test_the_largest_allowed_seed_trains_and_the_next_is_refused_before_any_work():
+    """sacred seeds numpy's global generator, whose limit is 2**32 - 1: the rule says so
+    instead of numpy's own ValueError from inside sacred."""
+    done = ex.run(named_configs=["nav2d", "smoke"], config_updates={
+        "seed": 2**32 - 1, "progress": False, "n_iterations": 1}, options={"--loglevel": "ERROR"})
+    assert done.status == "COMPLETED"
+    with pytest.raises(ConfigError, match=r"seed=4294967296 is not allowed; it must be an "
+                                          r"integer in \[0, 2\*\*32 - 1\]"):
+        ex.run(named_configs=["nav2d", "smoke"], config_updates={"seed": 2**32,
+                                                                  "progress": False},
+               options={"--loglevel": "ERROR"})
+
+
+def test_env_kwargs_reach_the_environment_and_a_key_it_lacks_is_refused_naming_its_keys():
+    """The documented example trains (sacred used to refuse the added key with its own
+    ConfigAddedError); a key the environment does not take is refused before any work."""
+    done = ex.run(named_configs=["nav2d", "smoke"], config_updates={
+        "env_kwargs": {"close_loophole": True}, "progress": False, "n_iterations": 1},
+        options={"--loglevel": "ERROR"})
+    assert done.status == "COMPLETED" and done.config["env_kwargs"] == {"close_loophole": True}
+    with pytest.raises(ConfigError, match=r"env_kwargs=\{'bogus': 1\} is not allowed; nav2d's "
+                                          r"environment takes \['close_loophole', 'task'\]"):
+        validate_config({**default_config(), "env_kwargs": {"bogus": 1}})
+    with pytest.raises(ConfigError, match="the episode length is the config's horizon"):
+        validate_config({**default_config(), "env_kwargs": {"horizon": 5}})
+
+
+@pytest.mark.parametrize("key,value", [("n_tasks", 10**9), ("replay_capacity", 10**9),
+                                       ("horizon", 10**9), ("hidden", (10**9,))])
+def test_sizes_that_cannot_fit_are_refused_before_anything_is_allocated(key, value):
+    """Before: a raw MemoryError, or a climb past 1 GB that went on (n_tasks = 10**9)."""
+    import resource
+
+    from kshot_paper.trainer import KShotTrainer
+
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    cfg = {**resolve(["cheetah_dir", "smoke"]), key: value}
+    pattern = (r"^these sizes do not fit: they need about [0-9.e+]+ GiB, [0-9.e+]+ GiB of it "
+               r"for ([^(]*) \(.*\), and this machine has [0-9.]+ GiB available$")
+    with pytest.raises(ConfigError, match=pattern) as err:
+        KShotTrainer(cfg)
+    part = str(err.value).split(" GiB of it for ")[1].split(" (the")[0]
+    assert key in part  # the part that needs the most is named by the key that sized it
+    grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before  # kB
+    assert grown < 200_000

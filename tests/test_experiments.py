@@ -95,6 +95,17 @@ def test_a_preset_the_benchmark_lacks_is_refused_before_any_run(tmp_path, capsys
     assert "['smoke', 'quick', 'paper']" in err and not (tmp_path / "runs").exists()
 
 
+@pytest.mark.parametrize("key", ["seed", "method"])
+def test_a_sweep_refuses_to_set_what_each_run_sets_itself(tmp_path, capsys, key):
+    """--set seed=7 used to train seed 7 for every spec and then report each as missing."""
+    with pytest.raises(SystemExit):
+        experiments.main(["--benchmark", "cheetah_dir", "--preset", "smoke", "kshot=2",
+                          "--set", f"{key}=7", "--store", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert f"--set {key}=... is not allowed" in err and "NAME=SEEDS" in err
+    assert not (tmp_path / "runs").exists()
+
+
 def test_long_and_strong_default_batches_meet_the_seed_counts():
     for preset in ("long", "strong"):
         assert experiments.default_methods(preset) == {"kshot": 3, "none": 3, "oracle": 2,

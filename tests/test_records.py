@@ -106,6 +106,43 @@ def test_an_incomplete_published_record_is_moved_aside_not_counted_or_lost(recor
     assert sorted(p.name for p in aside.iterdir()) == ["config.json", "info.json", "run.json"]
 
 
+@pytest.mark.parametrize("fault", ["config is a list", "unequal steps and values",
+                                   "final_eval is a list", "run.json is a folder",
+                                   "config.json cut short"])
+def test_one_malformed_record_is_skipped_by_name_and_the_rest_still_load(record_dir, tmp_path,
+                                                                         fault):
+    import json
+    import shutil
+
+    root, _ = record_dir
+    (src,) = records.load_records(root)
+    good, bad = (records.publish(src.path, tmp_path / "tree" / n) for n in ("good", "bad"))
+    if fault == "config is a list":
+        (bad / "config.json").write_text("[]")
+    elif fault == "unequal steps and values":
+        m = json.loads((bad / "metrics.json").read_text())
+        next(iter(m.values()))["values"].pop()
+        (bad / "metrics.json").write_text(json.dumps(m))
+    elif fault == "final_eval is a list":
+        info = json.loads((bad / "info.json").read_text())
+        info["final_eval"] = [1.0]
+        (bad / "info.json").write_text(json.dumps(info))
+    elif fault == "run.json is a folder":
+        (bad / "run.json").unlink()
+        (bad / "run.json").mkdir()
+    else:
+        (bad / "config.json").write_text('{"benchmark": "nav')
+    with pytest.warns(records.SkippedRecordWarning, match=f"skipped {bad}"):
+        loaded = records.load_records(tmp_path / "tree")
+    assert [r.path for r in loaded] == [good]
+    with pytest.warns(records.SkippedRecordWarning):
+        assert len(records.summarize(tmp_path / "tree")) == 1
+    if fault != "config.json cut short":
+        with pytest.raises(records.MalformedRecordError, match=str(bad)):
+            records.load_record(bad)
+    shutil.rmtree(tmp_path / "tree")
+
+
 def test_records_cli_on_a_missing_or_empty_folder_exits_2_with_a_message(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         records.main([str(tmp_path / "nonexistent")])
