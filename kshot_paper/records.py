@@ -360,14 +360,37 @@ def final_table(records: list[Record]) -> pd.DataFrame:
               .reset_index())
 
 
+#: a RUNNING record whose heartbeat (sacred's, every 10 s) is older than this is dead
+DEAD_AFTER_S = 120.0
+
+
+def shown_status(rec: Record, now=None) -> str:
+    """``rec.status``, except that a RUNNING record whose process is gone (no heartbeat for
+    :data:`DEAD_AFTER_S`: killed by SIGKILL or a lost node) says so."""
+    from datetime import UTC, datetime
+
+    if rec.status != "RUNNING":
+        return rec.status
+    try:
+        beat = json.loads((rec.path / "run.json").read_text()).get("heartbeat")
+        last = datetime.fromisoformat(beat).replace(tzinfo=UTC)
+    except (OSError, ValueError, TypeError):
+        return rec.status
+    age = ((now or datetime.now(UTC)) - last).total_seconds()
+    if age <= DEAD_AFTER_S:
+        return rec.status
+    return f"RUNNING, dead (no heartbeat for {age / 60:.0f} min)"
+
+
 def summarize(root: str | Path) -> pd.DataFrame:
-    """One row per run under ``root``: id, status, benchmark, method, seed, final test return,
-    its unadapted twin, and the environment steps."""
+    """One row per run under ``root``: id, status (a dead RUNNING run said as such),
+    benchmark, method, seed, final test return, its unadapted twin, and the environment
+    steps."""
     rows = []
     for rec in load_records(root, status=None):
         fe = rec.info.get("final_eval", {})
         last = rec.metric("test/return")
-        rows.append({"run": str(rec.path.relative_to(root)), "status": rec.status,
+        rows.append({"run": str(rec.path.relative_to(root)), "status": shown_status(rec),
                      "benchmark": rec.config.get("benchmark"), "method": rec.label,
                      "seed": rec.config.get("seed"),
                      "test_return": fe.get("test/return", last.value.iloc[-1] if len(last)

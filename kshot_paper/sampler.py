@@ -28,6 +28,10 @@ from kshot_paper.networks import ContextEncoder, LSTMState
 ActFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, ...]]
 
 
+class NonFiniteActionError(FloatingPointError):
+    """The policy gave a NaN or infinite action (its parameters are finite but too large)."""
+
+
 @dataclass
 class Phase:
     """Rollouts of N tasks for one phase; every array ``[N, E·H, ·]`` (slot = episode·H + t).
@@ -243,7 +247,11 @@ class _Lockstep:
         obs = self.obs_dev
         action, _, pre_tanh = self.act(obs, self.context, eps)
         action = action.to(self.dev)  # (the random reference acts on the CPU)
-        ended = self.step_envs(j, stepping, action.cpu().numpy())
+        action_np = action.cpu().numpy()
+        if not np.isfinite(action_np).all():
+            raise NonFiniteActionError(f"non-finite action of the policy at step {j + 1} of "
+                                       "the phase")
+        ended = self.step_envs(j, stepping, action_np)
         self.act_buf[j], self.eps[j], self.pre_tanh[j], self.ctx[j] = (action, eps, pre_tanh,
                                                                        self.context)
         self.valid_np[j] = self.active_np

@@ -47,6 +47,7 @@ from kshot_paper.networks import (
 from kshot_paper.replay import SequenceReplay, bootstrap_inputs, concat_phases
 from kshot_paper.sampler import (
     EncoderContext,
+    NonFiniteActionError,
     OracleContext,
     Phase,
     PhaseSpec,
@@ -462,8 +463,11 @@ class KShotTrainer:
         spec = PhaseSpec(self.cfg["trials"], self.cfg["horizon"],
                          self._seeds(self.cfg["trials"], len(envs)), self._noise, tasks,
                          clock=self._clock(0), device=self.device)
-        phase, state, context = sample_phase(
-            envs, self._actor(deterministic=deterministic), source, state, context, spec)
+        try:
+            phase, state, context = sample_phase(
+                envs, self._actor(deterministic=deterministic), source, state, context, spec)
+        except NonFiniteActionError as err:
+            raise NonFiniteError(f"{err} in {self._at('the trials of θ')}") from err
         return phase, (source, state, context)
 
     def adapt(self, trial: Phase, create_graph: bool | None = None) -> dict[str, torch.Tensor]:
@@ -489,8 +493,13 @@ class KShotTrainer:
         detached = {k: v.detach() for k, v in params.items()}
         spec = PhaseSpec(1, self.cfg["horizon"], seeds, self._noise,
                          clock=self._clock(self.cfg["trials"]), device=self.device)
-        phase, _, _ = sample_phase(envs, self._actor(detached, deterministic), source, state,
-                                   context, spec)
+        try:
+            phase, _, _ = sample_phase(envs, self._actor(detached, deterministic), source,
+                                       state, context, spec)
+        except NonFiniteActionError as err:  # θ' finite, but its actions are not
+            raise NonFiniteError(f"{err} in {self._at('the test episode of θ′')}: the "
+                                 f"adaptation step (inner_lr={self.cfg['inner_lr']:g}) took θ "
+                                 "where π overflows") from err
         return phase
 
     def _clock(self, episodes_done: int) -> tuple[int, int] | None:

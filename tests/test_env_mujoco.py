@@ -80,6 +80,22 @@ def test_ant_reward_is_directed_velocity_minus_costs_plus_healthy(contact_cost_w
         assert set(contact_terms) == {0.0}
 
 
+@pytest.mark.parametrize("env_id", [DIR, VEL, ANT])
+def test_an_action_beyond_the_range_costs_what_mujoco_applies_the_range_edge(env_id):
+    """MuJoCo clamps controls to their range, so an action of 1e200 moves the body as the edge
+    does; it now costs as the edge does too (before: a reward of -inf)."""
+    results = []
+    for scale in (1e200, 1.0):
+        env = gym.make(env_id)
+        task = env.unwrapped.sample_tasks(1, np.random.default_rng(0))[0]
+        env.reset(seed=3, options={"task": task})
+        sign = np.where(np.arange(env.action_space.shape[0]) % 2, -1.0, 1.0)
+        obs, reward, *_ = env.step(scale * sign)
+        results.append((obs, reward))
+    (obs_big, big), (obs_edge, edge) = results
+    assert np.isfinite(big) and big == edge and np.array_equal(obs_big, obs_edge)
+
+
 @pytest.mark.parametrize("env_id, dim", [(DIR, 20), (VEL, 20), (ANT, 27)])
 def test_observation_dims(env_id, dim):
     env = gym.make(env_id)

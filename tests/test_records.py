@@ -143,6 +143,24 @@ def test_one_malformed_record_is_skipped_by_name_and_the_rest_still_load(record_
     shutil.rmtree(tmp_path / "tree")
 
 
+def test_a_running_record_without_a_heartbeat_is_listed_as_dead(record_dir, tmp_path):
+    import json
+    from datetime import UTC, datetime, timedelta
+
+    root, _ = record_dir
+    (src,) = records.load_records(root)
+    dest = records.publish(src.path, tmp_path / "runs" / "1")
+    run = json.loads((dest / "run.json").read_text())
+    now = datetime.now(UTC)
+    for age, shown in ((timedelta(seconds=30), "RUNNING"),
+                       (timedelta(minutes=42), "RUNNING, dead (no heartbeat for 42 min)")):
+        run.update(status="RUNNING", heartbeat=(now - age).replace(tzinfo=None).isoformat())
+        (dest / "run.json").write_text(json.dumps(run))
+        rec = records.load_record(dest)
+        assert records.shown_status(rec, now=now) == shown
+    assert records.summarize(tmp_path / "runs")["status"].iloc[0].startswith("RUNNING, dead")
+
+
 def test_records_cli_on_a_missing_or_empty_folder_exits_2_with_a_message(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         records.main([str(tmp_path / "nonexistent")])

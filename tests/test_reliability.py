@@ -291,3 +291,13 @@ def test_a_signal_while_sacred_sets_up_or_finishes_is_held_back(tmp_path):
         os.kill(os.getpid(), signal.SIGINT)
         assert held == [signal.SIGINT]
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+
+
+def test_an_adaptation_step_that_makes_the_policy_overflow_is_named_as_such(tmp_path):
+    """inner_lr=1e30 leaves θ' finite but π's output NaN: the run fails naming the test
+    episode of θ' and the step size (before: the environment's "the action must be finite")."""
+    run_dir, error = observed(tmp_path / "runs", inner_lr=1e30)
+    assert isinstance(error, NonFiniteError)
+    assert "non-finite action of the policy" in str(error)
+    assert "the test episode of θ′ (iteration 1)" in str(error) and "inner_lr=1e+30" in str(error)
+    assert status(run_dir) == "FAILED"

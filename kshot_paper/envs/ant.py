@@ -120,7 +120,10 @@ class AntRandDirEnv(TaskEnvMixin, AntEnv):
         return super().reset(seed=seed)
 
     def step(self, action):
-        action = self._checked_action(action)
+        # MuJoCo clamps the controls to their range; the control cost is of what it applies
+        # (an action of 1e200 would cost inf)
+        action = np.clip(self._checked_action(action), self.action_space.low,
+                         self.action_space.high)
         xy_before = self.data.qpos[0:2].copy()
         self.do_simulation(action, self.frame_skip)
         xy_after = self.data.qpos[0:2]

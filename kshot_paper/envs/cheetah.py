@@ -69,7 +69,10 @@ class _HalfCheetahTaskEnv(TaskEnvMixin, HalfCheetahEnv):
         return self._ctrl_cost_weight * float(np.square(np.asarray(action, np.float64)).sum())
 
     def step(self, action):
-        action = self._checked_action(action)
+        # MuJoCo clamps the controls to their range; the control cost is of what it applies
+        # (an action of 1e200 would cost inf)
+        action = np.clip(self._checked_action(action), self.action_space.low,
+                         self.action_space.high)
         x_before = self.data.qpos[0]
         self.do_simulation(action, self.frame_skip)
         mujoco.mj_kinematics(self.model, self.data)  # xpos of now, not of the last substep
