@@ -6,8 +6,15 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-from-lock
 PRESET ?= quick
 
-.PHONY: env test reproduce bench lock kernel clean-env
+.PHONY: help env test reproduce figures bench lock kernel clean-env
 
+## List the targets and what each does (this text).
+help:
+	@awk '/^## /{doc = doc (doc ? " " : "") substr($$0, 4); next} \
+	  /^[a-z][a-z-]*:/{if (doc) {split($$0, t, ":"); printf "  make %-11s %s\n", t[1], doc}; doc = ""; next} \
+	  /^[A-Z_]+ [?:]?=/{next} {doc = ""}' $(MAKEFILE_LIST)
+
+## Build .venv from environment.lock (once; again only when the lock changes).
 env: $(STAMP)
 
 $(STAMP): environment.lock
@@ -23,14 +30,20 @@ $(STAMP): environment.lock
 	@touch $(STAMP)
 	@echo ">>> environment ready: $(VENV)"
 
-## The README's test command.
+## Run the test suite: what CI runs (.ci/run), about 7 min.
 test: $(STAMP)
 	$(PY) -m pytest
 
-## The README's main command: regenerate the paper's figures (PRESET=smoke|quick|paper).
+## Train every benchmark at PRESET (smoke|quick|paper; default quick, about 3 h) and draw its figures.
 reproduce: $(STAMP)
 	$(PY) -m kshot_paper.reproduce --preset $(PRESET)
 
+## Redraw every committed figure from the committed records (about a minute; trains nothing).
+figures: $(STAMP)
+	$(PY) -m kshot_paper.reproduce --only figures --records records/quick
+	$(PY) -m kshot_paper.learner_check figure
+
+## Time the critic step, the sampler and the environments: runs/bench.json (about 7 min).
 bench: $(STAMP)
 	$(PY) -m kshot_paper.bench
 
@@ -48,5 +61,6 @@ lock:
 	@! grep -q '^nvidia-' environment.lock || (echo "environment.lock pulls CUDA packages: refusing" && exit 1)
 	@! grep -q '^--' environment.lock || (echo "environment.lock names a source: refusing" && exit 1)
 
+## Remove .venv (the next target rebuilds it).
 clean-env:
 	rm -rf $(VENV)

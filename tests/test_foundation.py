@@ -82,3 +82,38 @@ def test_no_mujoco_log_after_loading_halfcheetah(tmp_path, monkeypatch):
             "e.step(e.action_space.sample()); e.close()")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path, capture_output=True)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def _relative_links(path: Path) -> list[str]:
+    text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)  # not inside code blocks
+    links = re.findall(r"\]\(([^)\s]+)\)", text)
+    return [link for link in links if not re.match(r"[a-z]+:", link) and not link.startswith("#")]
+
+
+@pytest.mark.parametrize("doc", ["README.md", "CHANGELOG.md",
+                                 *sorted(p.relative_to(ROOT).as_posix()
+                                         for p in (ROOT / "docs").glob("*.md"))])
+def test_every_relative_link_of_the_docs_names_a_file_that_exists(doc):
+    path = ROOT / doc
+    missing = [link for link in _relative_links(path)
+               if not (path.parent / link.split("#")[0]).exists()]
+    assert missing == [], f"{doc} links to files that do not exist: {missing}"
+
+
+def test_the_readme_fits_in_12_kib_and_names_the_paper_and_its_citation():
+    readme = (ROOT / "README.md").read_bytes()
+    assert len(readme) <= 12 * 1024, len(readme)
+    first_screen = readme.decode()[:1500]
+    assert "https://openreview.net/forum?id=-RQVWPX73VP" in first_screen
+    assert "@inproceedings{" in first_screen and "CITATION.cff" in first_screen
+    assert (ROOT / "CITATION.cff").read_text().count("https://openreview.net/forum?id=") == 1
+
+
+def test_make_help_lists_every_documented_target():
+    out = subprocess.run(["make", "-s", "help"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=30, check=True).stdout
+    documented = re.findall(r"^## .*\n(?:[A-Z_]+ [?:]?=.*\n)*([a-z][a-z-]*):",
+                            (ROOT / "Makefile").read_text(), flags=re.M)
+    assert {"help", "env", "test", "reproduce", "figures", "bench", "lock"} <= set(documented)
+    for target in documented:
+        assert re.search(rf"^  make {target} +\S", out, flags=re.M), target
