@@ -30,6 +30,7 @@ import fcntl
 import json
 import logging
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -369,6 +370,14 @@ def ray_session(address: str | None = None, parallel: int | None = None):
     os.environ[_LOOPBACK_ENV] = "0"  # for Ray's own processes, which read it at import
     ray_constants.ENABLE_RAY_CLUSTER = False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    # Ray's token authentication would otherwise write a token into ~/.ray for this private
+    # instance: give it one for this session alone (its own processes inherit it)
+    own_token = not (os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH"))
+    if own_token:
+        import secrets
+
+        os.environ["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
+    session_dir = None
     try:
         for attempt in range(1, START_TRIES + 1):
             try:
@@ -380,14 +389,27 @@ def ray_session(address: str | None = None, parallel: int | None = None):
                 if "timed out during startup" not in str(err) or attempt == START_TRIES:
                     raise
                 ray.shutdown()
+        session_dir = _session_dir(ray)
         yield ray
     finally:
         ray.shutdown()
+        if session_dir is not None:  # its logs and sockets, in the system's temp folder
+            shutil.rmtree(session_dir, ignore_errors=True)
+        if own_token:
+            os.environ.pop("RAY_AUTH_TOKEN", None)
         ray_constants.ENABLE_RAY_CLUSTER = saved[1]
         if saved[0] is None:
             os.environ.pop(_LOOPBACK_ENV, None)
         else:
             os.environ[_LOOPBACK_ENV] = saved[0]
+
+
+def _session_dir(ray) -> Path | None:
+    """The folder of the running private Ray session (None where Ray does not say)."""
+    try:
+        return Path(ray._private.worker._global_node.get_session_dir_path())
+    except AttributeError:
+        return None
 
 
 @dataclass
