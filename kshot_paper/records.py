@@ -38,6 +38,8 @@ class Record:
     status: str
     metrics: pd.DataFrame  # columns: name, step, value
     trajectories: list[dict] | None
+    #: MuJoCo: per-step measures of some evaluations, by env steps (kshot_paper.behaviour)
+    behaviour: dict | None = None
 
     @property
     def run_id(self) -> str:
@@ -151,8 +153,12 @@ def load_record(run_dir: str | Path, strict: bool = True) -> Record:
     info = _read_json(run_dir / "info.json", strict)
     metrics = _read_json(run_dir / "metrics.json", strict)
     trajectories = _read_json(run_dir / "eval_trajectories.json", strict)
+    measures = _read_json(run_dir / "behaviour.json", strict)
     _check_shapes(run_dir, config, run, info, metrics)
-    broken = any(v is BROKEN for v in (run, info, metrics, trajectories))
+    if measures not in (None, BROKEN) and not isinstance(measures, dict):
+        raise MalformedRecordError(f"{run_dir / 'behaviour.json'} holds a JSON "
+                                   f"{type(measures).__name__} where a record has an object")
+    broken = any(v is BROKEN for v in (run, info, metrics, trajectories, measures))
     run = run if isinstance(run, dict) else {}
     # sacred writes metrics.json before it marks a run COMPLETED: without it the copy was cut
     broken = broken or (run.get("status") == "COMPLETED" and metrics is None)
@@ -164,12 +170,13 @@ def load_record(run_dir: str | Path, strict: bool = True) -> Record:
         rows += [(name, s, v) for s, v in zip(m["steps"], m["values"], strict=True)]
     return Record(run_dir, config, info, BROKEN if broken else run.get("status", "UNKNOWN"),
                   pd.DataFrame(rows, columns=["name", "step", "value"]),
-                  None if trajectories is BROKEN else trajectories)
+                  None if trajectories is BROKEN else trajectories,
+                  None if measures is BROKEN else measures)
 
 
 #: what :func:`load_record` reads (``cout.txt`` is kept for the reader).
 RECORD_FILES = ("config.json", "run.json", "info.json", "metrics.json", "cout.txt",
-                "eval_trajectories.json")
+                "eval_trajectories.json", "behaviour.json")
 
 
 def publish(run_dir: str | Path, dest: str | Path, trajectories: bool = True) -> Path:

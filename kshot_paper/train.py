@@ -26,6 +26,7 @@ from pathlib import Path
 from sacred.observers import FileStorageObserver
 from tqdm.auto import tqdm
 
+from kshot_paper import behaviour
 from kshot_paper.checkpoint import (
     CheckpointLock,
     load_checkpoint,
@@ -132,6 +133,7 @@ def deferring_signals():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        _deferred.clear()  # a signal held past the command is the command's, not the next's
 
 
 def run_training(cfg: dict, run) -> float:
@@ -178,6 +180,16 @@ def _train_locked(cfg: dict, run, trainer: KShotTrainer, ckpt_dir) -> float:
     if resume_state is not None and "final_eval" in resume_state:  # resumed after its end
         last_eval = resume_state["final_eval"]["metrics"]
         trajectories = resume_state["final_eval"]["trajectories"]
+    # per-step measures of some evaluations (MuJoCo): kept in checkpoints, written at the end
+    kept = dict(resume_state.get("behaviour", {})) if resume_state is not None else {}
+    measured = cfg["benchmark"] in behaviour.BENCHMARKS
+
+    def evaluate(final: bool) -> tuple[dict[str, float], list[dict]]:
+        metrics, trajs = trainer.evaluate()
+        if measured and behaviour.due(trainer.env_steps, kept, final):
+            kept[str(trainer.env_steps)] = behaviour.evaluation_measures(
+                cfg["benchmark"], trajs, cfg["horizon"])
+        return metrics, trajs
 
     def finished() -> bool:  # the iteration cap, or the env-step budget when one is set
         return trainer.iteration >= n_it or (by_steps and trainer.env_steps >= max_steps)
@@ -187,10 +199,11 @@ def _train_locked(cfg: dict, run, trainer: KShotTrainer, ckpt_dir) -> float:
         log.log(metrics, trainer.env_steps)
         done = finished()
         if trainer.iteration % cfg["eval_every"] == 0 or done:
-            last_eval, trajectories = trainer.evaluate()
+            last_eval, trajectories = evaluate(done)
             log.log(last_eval, trainer.env_steps)
         if ckpt_dir and (trainer.iteration % cfg["checkpoint_every"] == 0 or done):
-            state = {"trainer": trainer.state_dict(), "config": cfg, "metrics": log.history}
+            state = {"trainer": trainer.state_dict(), "config": cfg, "metrics": log.history,
+                     "behaviour": kept}
             if done:  # a resume from here reports this evaluation instead of drawing anew
                 state["final_eval"] = {"metrics": last_eval, "trajectories": trajectories}
             save_checkpoint(ckpt_dir, state)
@@ -199,26 +212,32 @@ def _train_locked(cfg: dict, run, trainer: KShotTrainer, ckpt_dir) -> float:
         bar.update(trainer.env_steps - bar.n if by_steps else 1)
     bar.close()
     if not last_eval:  # resumed from a finished run
-        last_eval, trajectories = trainer.evaluate()
+        last_eval, trajectories = evaluate(True)
     run.info["final_eval"] = last_eval
     run.info["env_steps"] = trainer.env_steps
     run.info["adaptation_steps_per_task"] = cfg["trials"] * cfg["horizon"]
     # this process's CPU time (a resumed run's earlier processes are not counted)
     run.info["cpu_minutes"] = (time.process_time() - cpu_start) / 60
     _save_trajectories(run, ckpt_dir, trajectories)
+    if measured:
+        _save_artifact(run, ckpt_dir, behaviour.ARTIFACT, json.dumps(kept))
     return float(last_eval["test/return"])
 
 
 def _save_trajectories(run, ckpt_dir, trajectories) -> None:
     """The final evaluation's trials and test episodes per task (Fig. 3 is drawn from them)."""
-    payload = json.dumps(trajectories)
+    _save_artifact(run, ckpt_dir, TRAJECTORY_ARTIFACT, json.dumps(trajectories))
+
+
+def _save_artifact(run, ckpt_dir, name: str, payload: str) -> None:
+    """``payload`` as the run's artifact ``name`` (and beside a separate checkpoint folder)."""
     if ckpt_dir is not None and observer_dir(run) != Path(ckpt_dir):
         Path(ckpt_dir).mkdir(parents=True, exist_ok=True)
-        (Path(ckpt_dir) / TRAJECTORY_ARTIFACT).write_text(payload)
+        (Path(ckpt_dir) / name).write_text(payload)
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / TRAJECTORY_ARTIFACT
+        path = Path(tmp) / name
         path.write_text(payload)
-        run.add_artifact(str(path), TRAJECTORY_ARTIFACT)
+        run.add_artifact(str(path), name)
 
 
 @ex.main

@@ -28,8 +28,8 @@ def test_published_records_drop_checkpoints_trajectories_and_machine_paths(grid)
         assert (rec.path / CHECKPOINT_NAME).exists()  # the scratch copy keeps its checkpoint
     for name in ("kshot_seed1", "random_seed1"):
         pub = root / "pub" / name
-        assert sorted(p.name for p in pub.iterdir()) == ["config.json", "cout.txt", "info.json",
-                                                         "metrics.json", "run.json"]
+        assert sorted(p.name for p in pub.iterdir()) == [  # MuJoCo keeps the measures
+            "behaviour.json", "config.json", "cout.txt", "info.json", "metrics.json", "run.json"]
         text = "".join((pub / f).read_text() for f in ("config.json", "run.json", "info.json"))
         assert str(root) not in text
         info = json.loads((pub / "info.json").read_text())

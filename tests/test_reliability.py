@@ -291,6 +291,7 @@ def test_a_signal_while_sacred_sets_up_or_finishes_is_held_back(tmp_path):
         os.kill(os.getpid(), signal.SIGINT)
         assert held == [signal.SIGINT]
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    assert train._deferred == []  # nothing held over to stop the next run
 
 
 def test_an_adaptation_step_that_makes_the_policy_overflow_is_named_as_such(tmp_path):

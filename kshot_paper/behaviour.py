@@ -1,0 +1,79 @@
+"""What the K trials and the test episode do on MuJoCo, per step, as compact arrays.
+
+The evaluation's trajectories hold whole observations (megabytes, left out of published MuJoCo
+records). From them this module keeps, per evaluation task and episode (the K trials, then the
+test episode with θ′): the torso's x-velocity at every step and, for Ant, the torso's height and
+heading. They are stored as float16 arrays in base64 (a few kB an evaluation) in each run's
+``behaviour.json``, at the final evaluation and at the first evaluation at or past each of
+:data:`MILESTONES` env steps.
+
+HalfCheetah: the velocity is the one its reward pays, the torso's x displacement over the
+step divided by dt (the observation's last three entries are the torso's position). Ant: the
+observation has no x position, so the velocity is the simulator's at the end of the step
+(``qvel[0]``, observation entry 13); the height is ``qpos[2]`` (entry 0) and the heading the
+yaw of the torso's quaternion (entries 1–4), in radians.
+"""
+
+from __future__ import annotations
+
+import base64
+
+import numpy as np
+
+MILESTONES = (100_000, 300_000, 500_000)
+BENCHMARKS = ("cheetah_dir", "cheetah_vel", "ant_dir")
+DT = 0.05  # seconds per env step on both robots (frame skip × timestep)
+ARTIFACT = "behaviour.json"
+
+
+def episode_measures(benchmark: str, obs: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-step measures of one episode from its observations (``[steps + 1, dim]``: the
+    reset observation first, each step's next observation after it)."""
+    obs = np.asarray(obs, np.float64)
+    if benchmark in BENCHMARKS[:2]:
+        return {"x_velocity": np.diff(obs[:, -3]) / DT}
+    if benchmark == "ant_dir":
+        after = obs[1:]
+        w, x, y, z = after[:, 1], after[:, 2], after[:, 3], after[:, 4]
+        return {"x_velocity": after[:, 13], "torso_height": after[:, 0],
+                "heading": np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))}
+    raise ValueError(f"benchmark={benchmark!r} has no behaviour measures; they are for "
+                     "cheetah_dir, cheetah_vel and ant_dir")
+
+
+def evaluation_measures(benchmark: str, trajectories: list[dict], horizon: int) -> dict:
+    """One evaluation's measures: ``tasks`` (as evaluated) and, per measure, an array
+    ``[task, episode, step]`` (episodes: the K trials, then the test episode; NaN after an
+    episode that ended early), encoded by :func:`encode`."""
+    names = list(episode_measures(benchmark, np.zeros((2, 27))))
+    episodes = [[*t["trials"], t["test"]] for t in trajectories]
+    out = {name: np.full((len(episodes), len(episodes[0]), horizon), np.nan, np.float32)
+           for name in names}
+    for i, eps in enumerate(episodes):
+        for e, ep in enumerate(eps):
+            for name, v in episode_measures(benchmark, ep["obs"]).items():
+                out[name][i, e, :len(v)] = v
+    return {"tasks": [t["task"] for t in trajectories],
+            **{name: encode(v) for name, v in out.items()}}
+
+
+def encode(array: np.ndarray) -> dict:
+    """A float array as ``{"shape", "dtype": "float16", "base64"}`` (3 significant digits)."""
+    a = np.asarray(array, np.float16)
+    return {"shape": list(a.shape), "dtype": "float16",
+            "base64": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def decode(blob: dict) -> np.ndarray:
+    """The array :func:`encode` wrote, as float32."""
+    if blob.get("dtype") != "float16":
+        raise ValueError(f"an encoded array has dtype float16, got {blob.get('dtype')!r}")
+    raw = np.frombuffer(base64.b64decode(blob["base64"]), np.float16)
+    return raw.reshape(blob["shape"]).astype(np.float32)
+
+
+def due(env_steps: int, kept: dict, final: bool) -> bool:
+    """Whether the evaluation at ``env_steps`` is kept, given those ``kept`` so far (keyed by
+    their env steps): the final one, and the first at or past each milestone."""
+    steps = [int(k) for k in kept]
+    return final or any(m <= env_steps and not any(k >= m for k in steps) for m in MILESTONES)

@@ -1,0 +1,120 @@
+"""The per-step measures of the trials and test episodes, checked against the simulator."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import kshot_paper  # noqa: F401  (registers the environments)
+from kshot_paper import behaviour
+from kshot_paper.envs.tasks import BENCHMARKS
+
+
+def rollout(benchmark, steps=40, seed=0):
+    """Observations of one random episode, with the simulator's values after each step."""
+    env = gym.make(BENCHMARKS[benchmark].env_id)
+    rng = np.random.default_rng(seed)
+    task = env.unwrapped.sample_tasks(1, rng)[0]
+    obs, _ = env.reset(seed=seed, options={"task": task})
+    env.action_space.seed(seed)
+    observations, sim = [obs], []
+    for _ in range(steps):
+        obs, _, terminated, _, info = env.step(env.action_space.sample())
+        data = env.unwrapped.data
+        sim.append({"info": info, "qpos": data.qpos.copy(), "qvel": data.qvel.copy()})
+        observations.append(obs)
+        if terminated:
+            break
+    return np.array(observations), sim
+
+
+@pytest.mark.parametrize("benchmark", ["cheetah_dir", "cheetah_vel"])
+def test_the_cheetahs_velocity_is_the_one_its_reward_pays(benchmark):
+    obs, sim = rollout(benchmark)
+    v = behaviour.episode_measures(benchmark, obs)["x_velocity"]
+    assert len(v) == len(sim)
+    np.testing.assert_allclose(v, [s["info"]["x_velocity"] for s in sim], rtol=1e-5,
+                               atol=1e-4)
+
+
+def test_the_ants_velocity_height_and_heading_are_the_simulators():
+    obs, sim = rollout("ant_dir", steps=60)
+    m = behaviour.episode_measures("ant_dir", obs)
+    np.testing.assert_allclose(m["x_velocity"], [s["qvel"][0] for s in sim], atol=1e-6)
+    np.testing.assert_allclose(m["torso_height"], [s["qpos"][2] for s in sim], atol=1e-6)
+    # the yaw of the torso's quaternion: rotating the body's x axis gives the heading
+    for s, yaw in zip(sim, m["heading"], strict=True):
+        w, x, y, z = s["qpos"][3:7] / np.linalg.norm(s["qpos"][3:7])
+        x_axis = np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)])
+        assert yaw == pytest.approx(np.arctan2(x_axis[1], x_axis[0]), abs=1e-5)
+
+
+def test_nav2d_has_no_measures_and_says_for_which_benchmarks_they_are():
+    with pytest.raises(ValueError, match="benchmark='nav2d' has no behaviour measures"):
+        behaviour.episode_measures("nav2d", np.zeros((3, 3)))
+
+
+def test_an_encoded_array_round_trips_at_float16_and_an_evaluation_is_a_few_kb():
+    a = np.random.default_rng(0).normal(0, 3, size=(6, 3, 200))
+    a[0, 2, 150:] = np.nan  # an episode that ended early
+    blob = behaviour.encode(a)
+    back = behaviour.decode(json.loads(json.dumps(blob)))
+    assert back.shape == (6, 3, 200) and np.isnan(back[0, 2, 150:]).all()
+    np.testing.assert_allclose(back[~np.isnan(back)], a[~np.isnan(a)], rtol=1e-3, atol=1e-3)
+    assert len(json.dumps(blob)) < 10_000  # one measure of a long-preset evaluation
+    with pytest.raises(ValueError, match="dtype float16"):
+        behaviour.decode({**blob, "dtype": "float64"})
+
+
+def test_the_final_evaluation_and_the_first_past_each_milestone_are_kept():
+    kept = {}
+    for steps, final in ((96_000, False), (108_000, False), (120_000, False),
+                         (300_000, False), (312_000, False), (500_400, True)):
+        if behaviour.due(steps, kept, final):
+            kept[str(steps)] = {}
+    assert list(kept) == ["108000", "300000", "500400"]
+    assert behaviour.due(1_000, {}, True) and not behaviour.due(1_000, {}, False)
+
+
+def test_an_evaluation_keeps_every_task_and_episode_with_nan_after_an_early_end():
+    obs, _ = rollout("cheetah_dir", steps=20)
+    short = {"obs": obs[:11].tolist()}
+    whole = {"obs": obs.tolist()}
+    trajs = [{"task": {"direction": 1}, "trials": [whole, short], "test": whole},
+             {"task": {"direction": -1}, "trials": [short, whole], "test": short}]
+    m = behaviour.evaluation_measures("cheetah_dir", trajs, horizon=20)
+    v = behaviour.decode(m["x_velocity"])
+    assert m["tasks"] == [{"direction": 1}, {"direction": -1}] and v.shape == (2, 3, 20)
+    assert np.isnan(v[0, 1, 10:]).all() and not np.isnan(v[0, 1, :10]).any()
+    assert not np.isnan(v[0, 0]).any() and np.isnan(v[1, 2, 10:]).all()
+
+
+def test_a_mujoco_run_records_its_final_evaluations_measures_and_publishing_keeps_them(
+        tmp_path):
+    from sacred.observers import FileStorageObserver
+
+    from kshot_paper import records
+    from kshot_paper.train import ex
+
+    obs = FileStorageObserver(str(tmp_path / "runs"))
+    ex.observers.append(obs)
+    try:
+        run = ex.run(named_configs=["ant_dir", "smoke"], config_updates={"progress": False},
+                     options={"--loglevel": "ERROR"})
+    finally:
+        ex.observers.remove(obs)
+    rec = records.load_record(obs.dir)
+    cfg = run.config
+    (steps,) = rec.behaviour  # smoke: the final evaluation only (no milestone reached)
+    assert int(steps) == rec.info["env_steps"]
+    shape = [cfg["n_eval_tasks"], cfg["trials"] + 1, cfg["horizon"]]
+    for name in ("x_velocity", "torso_height", "heading"):
+        assert behaviour.decode(rec.behaviour[steps][name]).shape == tuple(shape)
+    # the test episode's measures are those of the final evaluation's trajectories
+    test_obs = np.array(rec.trajectories[0]["test"]["obs"])
+    height = behaviour.decode(rec.behaviour[steps]["torso_height"])[0, -1]
+    n = len(test_obs) - 1
+    np.testing.assert_allclose(height[:n], test_obs[1:, 0], rtol=2e-3)
+    pub = records.load_record(records.publish(rec.path, tmp_path / "pub", trajectories=False))
+    assert pub.trajectories is None and pub.behaviour == rec.behaviour
