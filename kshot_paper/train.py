@@ -80,6 +80,27 @@ def code_version() -> dict:
     return {"commit": head, "uncommitted_changes": bool(dirty)}
 
 
+def machine_info(device) -> dict:
+    """Where the run trained: the device, torch's and Python's versions, the CPU model."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    info = {"device": str(device), "torch": str(torch.__version__),
+            "python": platform.python_version(), "cpu": cpu}
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    return info
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM (or SIGINT) arrived: sacred records a KeyboardInterrupt as INTERRUPTED."""
 
@@ -163,6 +184,7 @@ def _train_locked(cfg: dict, run, trainer: KShotTrainer, ckpt_dir) -> float:
             resume_state = load_checkpoint(cfg["resume"], cfg)
             remove_stale_temps(source)
     run.info["code"] = code_version()
+    run.info["machine"] = machine_info(trainer.device)
     cpu_start = time.process_time()
     log = MetricLog(run)
     if resume_state is not None:

@@ -118,3 +118,4 @@ def test_a_mujoco_run_records_its_final_evaluations_measures_and_publishing_keep
     np.testing.assert_allclose(height[:n], test_obs[1:, 0], rtol=2e-3)
     pub = records.load_record(records.publish(rec.path, tmp_path / "pub", trajectories=False))
     assert pub.trajectories is None and pub.behaviour == rec.behaviour
+

@@ -45,3 +45,25 @@ def test_license_is_the_mit_license_pyproject_declares():
     text = (ROOT / "LICENSE").read_text()
     assert text.startswith("MIT License") and "the kshot-paper authors" in text
     assert 'license = { text = "MIT" }' in (ROOT / "pyproject.toml").read_text()
+
+
+def test_a_run_record_says_where_it_trained(tmp_path):
+    import platform
+
+    import torch
+    from sacred.observers import FileStorageObserver
+
+    from kshot_paper import records
+    from kshot_paper.train import ex
+
+    obs = FileStorageObserver(str(tmp_path / "runs"))
+    ex.observers.append(obs)
+    try:
+        ex.run(named_configs=["nav2d", "smoke"], config_updates={"progress": False,
+                                                                 "n_iterations": 1},
+               options={"--loglevel": "ERROR"})
+    finally:
+        ex.observers.remove(obs)
+    machine = records.load_record(obs.dir).info["machine"]
+    assert machine["device"] == "cpu" and machine["torch"] == torch.__version__
+    assert machine["python"] == platform.python_version() and machine["cpu"]
