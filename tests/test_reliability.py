@@ -281,6 +281,7 @@ def test_a_signal_while_sacred_sets_up_or_finishes_is_held_back(tmp_path):
     record): it is held, and stops the run at the start of training, before any work."""
     from kshot_paper import train
 
+    before = signal.getsignal(signal.SIGTERM)
     with train.deferring_signals() as held:
         os.kill(os.getpid(), signal.SIGTERM)
         assert held == [signal.SIGTERM]
@@ -290,7 +291,7 @@ def test_a_signal_while_sacred_sets_up_or_finishes_is_held_back(tmp_path):
         assert held == []
         os.kill(os.getpid(), signal.SIGINT)
         assert held == [signal.SIGINT]
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) == before  # restored as it was
     assert train._deferred == []  # nothing held over to stop the next run
 
 
