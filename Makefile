@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-from-lock
 PRESET ?= quick
 
-.PHONY: help env test reproduce figures bench lock kernel clean-env
+.PHONY: help env torch-source test reproduce figures bench lock kernel clean-env
 
 ## List the targets and what each does (this text).
 help:
@@ -20,6 +20,7 @@ env: $(STAMP)
 $(STAMP): environment.lock
 	@echo ">>> creating $(VENV) from environment.lock: $$(grep -c '^[a-z0-9]' environment.lock) pinned packages (first time only)"
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(MAKE) --no-print-directory torch-source
 	@echo ">>> pip: one line per package found, then 'Installing collected packages' (2-3 min here; a size line every 30 s)"
 	set -o pipefail; ( trap 'kill $$s 2>/dev/null; exit 0' TERM; while :; do sleep 30 & s=$$!; wait $$s; \
 	  echo "    ... pip still working: $(VENV) holds $$(du -sh $(VENV) | cut -f1) of about 1.9G"; done ) & ticker=$$!; \
@@ -29,6 +30,16 @@ $(STAMP): environment.lock
 	$(PY) -m ipykernel install --sys-prefix --name kshot-paper --display-name "Python (kshot-paper)" >/dev/null
 	@touch $(STAMP)
 	@echo ">>> environment ready: $(VENV)"
+
+## Check, before any download, that pip finds the lock's CPU torch (PyTorch's CPU wheel index).
+torch-source:
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@pin=$$(grep -o '^torch==[^ ]*' environment.lock); \
+	$(PY) -m pip install --dry-run --no-deps --ignore-installed --quiet --disable-pip-version-check "$$pin" >/dev/null 2>&1 \
+	|| { echo "error: pip finds no $$pin, the CPU build of torch that environment.lock pins."; \
+	     echo "  It is on PyTorch's CPU wheel index (its address is on PyTorch's install page):"; \
+	     echo "  pip config set global.extra-index-url <that index>, or export PIP_EXTRA_INDEX_URL, then run make again."; \
+	     exit 1; }
 
 ## Run the test suite: what CI runs (.ci/run), about 7 min.
 test: $(STAMP)

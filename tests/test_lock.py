@@ -63,3 +63,23 @@ def test_torch_is_the_cpu_build_and_no_cuda_package_is_pulled():
     names = {r.split("==")[0].lower(): r.split("==")[1].split()[0] for r in reqs}
     assert names["torch"].endswith("+cpu")
     assert not [n for n in names if n.startswith(("nvidia-", "triton"))]
+
+
+def test_make_env_says_how_to_reach_the_cpu_torch_before_downloading_anything(tmp_path):
+    """Without a source of the CPU torch wheel, `make env` stops at once with the fix (before,
+    pip gave "No matching distribution" after 48 s of downloads); with pip's configuration
+    here, the check passes."""
+    import os
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    ok = subprocess.run(["make", "-s", "torch-source"], cwd=root, capture_output=True,
+                        text=True, timeout=120)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    bare = {k: v for k, v in os.environ.items() if not k.startswith("PIP_")}
+    bare.update(PIP_CONFIG_FILE=os.devnull, PIP_NO_INDEX="1")
+    out = subprocess.run(["make", "-s", "torch-source"], cwd=root, capture_output=True,
+                         text=True, timeout=120, env=bare)
+    assert out.returncode != 0
+    assert "pip finds no torch==2.13.0+cpu" in out.stdout
+    assert "PIP_EXTRA_INDEX_URL" in out.stdout
