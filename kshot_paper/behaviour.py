@@ -77,3 +77,36 @@ def due(env_steps: int, kept: dict, final: bool) -> bool:
     their env steps): the final one, and the first at or past each milestone."""
     steps = [int(k) for k in kept]
     return final or any(m <= env_steps and not any(k >= m for k in steps) for m in MILESTONES)
+
+
+def _direction(task: dict) -> float:
+    """The sign of x-velocity a direction task pays for (cheetah: ``direction``; Ant: the
+    angle's cosine, θ ∈ {0, π})."""
+    if "direction" in task:
+        return float(np.sign(task["direction"]))
+    return float(np.sign(np.cos(task["angle"])))
+
+
+def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
+    """How much the K trials depend on the task and how well the test episode does what it
+    asks, from one evaluation's :func:`evaluation_measures`:
+
+    - direction tasks: ``trial_sign`` (the fraction of trials whose mean x-velocity has the
+      task's sign) and ``test_sign`` (the same for the test episodes);
+    - cheetah_vel: ``trial_corr`` (the correlation over tasks of the trials' mean velocity with
+      v*) and ``test_error`` (the test episodes' mean |v − v*|, per step).
+    """
+    v = decode(evaluation["x_velocity"])  # [task, episode, step]
+    mean = np.nanmean(v, axis=2)  # per task and episode
+    trials, test = mean[:, :-1], mean[:, -1]
+    tasks = evaluation["tasks"]
+    if benchmark == "cheetah_vel":
+        target = np.array([t["velocity"] for t in tasks], float)
+        trial_means = trials.mean(1)
+        corr = (float(np.corrcoef(trial_means, target)[0, 1])
+                if np.std(trial_means) > 0 and np.std(target) > 0 else float("nan"))
+        err = np.nanmean(np.abs(v[:, -1] - target[:, None]))
+        return {"trial_corr": corr, "test_error": float(err)}
+    sign = np.array([_direction(t) for t in tasks])
+    return {"trial_sign": float(np.mean(np.sign(trials) == sign[:, None])),
+            "test_sign": float(np.mean(np.sign(test) == sign))}

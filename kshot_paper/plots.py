@@ -10,6 +10,8 @@
 * :func:`adaptation_effect_figure` — not in the paper: the two effects of the adaptation step
   with their 95 % intervals (:mod:`kshot_paper.effects`).
 * :func:`critic_check_figure` — not in the paper: Q against the return earned, per seed.
+* :func:`behaviour_figure` — Fig. 3 for MuJoCo (not in the paper): per test task, the K
+  trials' and the test episode's x-velocity over the episode, one row per method.
 """
 
 from __future__ import annotations
@@ -104,6 +106,71 @@ def fig3_nav2d_exploration(record: Record, n_tasks: int = 4):
     fig.suptitle(f"{record.label}: trial phase and test phase on held-out tasks "
                  f"(run {record.run_id})", fontsize=10)
     fig.tight_layout()
+    return fig
+
+
+def _behaviour_tasks(benchmark: str, tasks: list[dict], n: int) -> list[int]:
+    """The tasks a panel row shows: each distinct task once (cheetah_vel: ``n`` spanning the
+    velocity range, slowest first)."""
+    if benchmark == "cheetah_vel":
+        order = np.argsort([t["velocity"] for t in tasks])
+        return [int(order[i]) for i in np.unique(np.linspace(0, len(order) - 1, n).round()
+                                                 .astype(int))]
+    seen, out = [], []
+    for i, t in enumerate(tasks):
+        if t not in seen:
+            seen.append(t)
+            out.append(i)
+    return out[:n]
+
+
+def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | None = None,
+                     n_tasks: int = 4):
+    """Fig. 3's view on MuJoCo: one row per method (``records``: label → record), one panel
+    per test task, the K trials (one colour each) and the test episode (black) as x-velocity
+    over the episode's steps, the task's target marked (the direction's sign as a grey arrow
+    and zero line; cheetah_vel's v* as a dashed line). ``steps`` picks the evaluation (its env
+    steps in ``behaviour.json``; default: the last one)."""
+    from kshot_paper import behaviour as bh
+
+    sns.set_theme(style="whitegrid")
+    rows = [(label, rec) for label, rec in records.items() if rec.behaviour]
+    if not rows:
+        raise ValueError("no record with behaviour measures (behaviour.json) to draw")
+    first = rows[0][1].behaviour
+    key = steps if steps is not None else max(first, key=int)
+    picks = _behaviour_tasks(benchmark, first[key]["tasks"], n_tasks)
+    fig, axes = plt.subplots(len(rows), len(picks), figsize=(3.4 * len(picks), 2.6 * len(rows)),
+                             squeeze=False, sharex=True, sharey=True)
+    for r, (label, rec) in enumerate(rows):
+        ev = rec.behaviour[key if key in rec.behaviour else max(rec.behaviour, key=int)]
+        v = bh.decode(ev["x_velocity"])
+        for c, i in enumerate(picks):
+            ax, task = axes[r, c], ev["tasks"][i]
+            ax.axhline(0, color="grey", lw=0.6)
+            if benchmark == "cheetah_vel":
+                ax.axhline(task["velocity"], color="grey", ls="--", lw=1.2, label="v*")
+                name = f"v* = {task['velocity']:.2f}"
+            else:
+                sign = bh._direction(task)
+                ax.annotate("", xy=(0.06, 0.5 + 0.3 * sign), xytext=(0.06, 0.5),
+                            xycoords="axes fraction",
+                            arrowprops={"arrowstyle": "->", "color": "grey", "lw": 1.5})
+                name = f"direction {'+' if sign > 0 else '−'}"
+            for k in range(v.shape[1] - 1):
+                ax.plot(v[i, k], color=TRIAL_COLOURS[k], lw=1.0, label=f"trial {k + 1}")
+            ax.plot(v[i, -1], color="k", lw=1.6, label="test (θ′)")
+            ax.set_title(f"{label}: {name}", fontsize=9)
+            if c == 0:
+                ax.set_ylabel("x-velocity (m/s)")
+            if r == len(rows) - 1:
+                ax.set_xlabel("step of the episode")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
+               frameon=False, bbox_to_anchor=(0.5, -0.02))
+    fig.suptitle(f"{benchmark}: what the K trials and the test episode do "
+                 f"(evaluation at {int(key) // 1000} k env steps)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     return fig
 
 

@@ -119,3 +119,64 @@ def test_a_mujoco_run_records_its_final_evaluations_measures_and_publishing_keep
     pub = records.load_record(records.publish(rec.path, tmp_path / "pub", trajectories=False))
     assert pub.trajectories is None and pub.behaviour == rec.behaviour
 
+
+
+def _evaluation(tasks, velocities):
+    return {"tasks": tasks, "x_velocity": behaviour.encode(np.asarray(velocities, float))}
+
+
+def test_direction_measures_count_the_trials_and_tests_that_go_the_tasks_way():
+    steps = np.ones(10)
+    # task +1: trials go +, −; test +.  task −1 (Ant's θ = π): trials −, −; test +.
+    v = [[steps, -steps, steps], [-steps, -steps, steps]]
+    for tasks in ([{"direction": 1}, {"direction": -1}], [{"angle": 0.0}, {"angle": np.pi}]):
+        m = behaviour.measures("cheetah_dir", _evaluation(tasks, v))
+        assert m == {"trial_sign": 0.75, "test_sign": 0.5}
+
+
+def test_velocity_measures_correlate_the_trials_with_the_target_and_score_the_test():
+    targets = [0.5, 1.5, 2.5]
+    trial = [np.full(8, t * 2) for t in targets]  # trials follow v* (correlation 1)
+    test = [np.full(8, t + 0.25) for t in targets]  # the test misses by 0.25 a step
+    v = [[tr, tr, te] for tr, te in zip(trial, test, strict=True)]
+    m = behaviour.measures("cheetah_vel", _evaluation([{"velocity": t} for t in targets], v))
+    assert m["trial_corr"] == pytest.approx(1.0) and m["test_error"] == pytest.approx(0.25)
+    flat = [[np.ones(8), np.ones(8), te] for te in test]  # trials that ignore the task
+    m = behaviour.measures("cheetah_vel", _evaluation([{"velocity": t} for t in targets], flat))
+    assert np.isnan(m["trial_corr"])
+
+
+@pytest.mark.parametrize("benchmark", ["cheetah_dir", "cheetah_vel"])
+def test_the_behaviour_figure_draws_a_row_per_method_and_a_panel_per_task(benchmark, tmp_path):
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import pandas as pd
+
+    from kshot_paper import plots
+    from kshot_paper.records import Record
+
+    tasks = ([{"direction": 1}, {"direction": -1}, {"direction": 1}] if benchmark ==
+             "cheetah_dir" else [{"velocity": v} for v in (2.5, 0.3, 1.2, 1.9, 0.8)])
+    v = np.random.default_rng(0).normal(size=(len(tasks), 3, 20))
+    ev = {"120000": {"tasks": tasks, "x_velocity": behaviour.encode(v)}}
+
+    def rec(name):
+        return Record(Path(name), {"benchmark": benchmark}, {}, "COMPLETED",
+                      pd.DataFrame(columns=["name", "step", "value"]), None, ev)
+
+    fig = plots.behaviour_figure({"K-shot": rec("a"), "context only": rec("b")}, benchmark)
+    axes = fig.get_axes()
+    n = 2 if benchmark == "cheetah_dir" else 4  # distinct directions; 4 velocities of 5
+    assert len(axes) == 2 * n
+    titles = [a.get_title() for a in axes]
+    assert titles[0].startswith("K-shot") and titles[n].startswith("context only")
+    if benchmark == "cheetah_vel":
+        assert [t.split("= ")[1] for t in titles[:n]] == ["0.30", "0.80", "1.90", "2.50"]
+    assert len(axes[0].get_lines()) >= 3  # two trials and the test
+    assert plots.save(fig, "behaviour", tmp_path)[0].stat().st_size > 10_000
+    with pytest.raises(ValueError, match="no record with behaviour measures"):
+        plots.behaviour_figure({"x": Record(Path("c"), {}, {}, "COMPLETED",
+                                            pd.DataFrame(), None)}, benchmark)
