@@ -42,7 +42,12 @@ from pathlib import Path
 
 from tqdm.std import tqdm  # text bars: no widget state left in executed notebooks
 
-from kshot_paper.checkpoint import CHECKPOINT_NAME, RESUMABLE_DIFFERENCES, _norm
+from kshot_paper.checkpoint import (
+    CHECKPOINT_NAME,
+    RESUMABLE_DIFFERENCES,
+    _norm,
+    remove_stale_temps,
+)
 from kshot_paper.records import Record, load_record, load_records, matches
 from kshot_paper.records import publish as publish_record
 
@@ -156,6 +161,19 @@ def resumable(spec: RunSpec, runs_dir: Path) -> Path | None:
     unfinished = [r for r in load_records(runs_dir, status=None, **spec.config_match())
                   if r.status != "COMPLETED" and (r.path / CHECKPOINT_NAME).exists()]
     return max((r.path for r in unfinished), key=_run_id, default=None)
+
+
+def remove_dead_temps(spec: RunSpec, runs_dir: Path) -> list[Path]:
+    """The temp files that runs of ``spec`` killed inside their first checkpoint write left
+    (no checkpoint, so nothing resumes them and no later save removes them). Called with the
+    spec's lock held: no other sweep trains it, so those runs are dead."""
+    if not Path(runs_dir).exists():
+        return []
+    removed = []
+    for rec in load_records(runs_dir, status=None, **spec.config_match()):
+        if rec.status != "COMPLETED" and not (rec.path / CHECKPOINT_NAME).exists():
+            removed += remove_stale_temps(rec.path)
+    return removed
 
 
 def publish(record: Record, dest: str | Path) -> Path:
@@ -295,6 +313,8 @@ def run_one(spec: RunSpec, store: str, publish_dir: str | None = None,
         if rec is not None:
             return {"status": "skipped", "path": str(rec.path)}
         resume = resumable(spec, store_path)
+        if resume is None:
+            remove_dead_temps(spec, store_path)
         logs = store_path / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log = logs / f"{spec.benchmark}-{spec.name}.log"

@@ -275,3 +275,22 @@ def test_a_run_in_progress_is_timed_by_its_own_evaluations_and_given_the_minutes
     text = experiments.format_plan([row, resume])
     assert "2.0 k env steps a minute, about 0 min left" in text.splitlines()[0]
     assert "a full run took 300 min on x, about 225 min left" in text.splitlines()[1]
+
+
+def test_the_temp_file_of_a_run_killed_in_its_first_save_is_removed_when_the_spec_restarts(
+        tmp_path):
+    """Such a run has no checkpoint, so nothing resumed it and no later save removed its temp
+    file; the sweep that starts the spec afresh does, and leaves resumable runs alone."""
+    spec = experiments.RunSpec("cheetah_dir", "smoke", "kshot", 1, ())
+    cfg = {**spec.config_match(), "trials": 2, "horizon": 20}
+    for run, has_checkpoint in (("1", False), ("2", True)):
+        d = tmp_path / run
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps(cfg))
+        (d / "run.json").write_text(json.dumps({"status": "RUNNING"}))
+        (d / ".checkpoint-killed.tmp").write_bytes(b"partial")
+        if has_checkpoint:
+            (d / CHECKPOINT_NAME).write_bytes(b"")
+    removed = experiments.remove_dead_temps(spec, tmp_path)
+    assert removed == [tmp_path / "1" / ".checkpoint-killed.tmp"]
+    assert (tmp_path / "2" / ".checkpoint-killed.tmp").exists()  # its resume removes it
