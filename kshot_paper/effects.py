@@ -1,10 +1,14 @@
-"""Does the adaptation step help? Two effects with bootstrap 95 % intervals (scipy.stats).
+"""Does the adaptation step help? Two effects with seed-level 95 % intervals (scipy.stats).
+
+The seed is the unit: a run's evaluations are not independent of each other, so each effect is
+reduced to one number per seed first.
 
 * :func:`within_run_effect` — paired, inside each run: ``test/return − test/return_unadapted``
-  at the same evaluation (the same tasks, context and start states; θ' against θ), over the last
-  ``last`` evaluations of every seed of a method.
+  at the same evaluation (the same tasks, context and start states; θ' against θ), averaged
+  over the last ``last`` evaluations of each seed; a t interval over the n seed means.
 * :func:`method_vs_context_only` — between runs: the method's final test return minus the
-  context-only baseline's (``adaptation=none``), resampling the seeds of each.
+  context-only baseline's (``adaptation=none``); Welch's t interval over the two groups of
+  seeds, and the exact permutation test's two-sided p over every split of the seeds.
 
 An interval that holds 0 says the data cannot tell the step from no step. Runs at another step
 size than their preset's now (kept from before a preset changed) are never pooled with the
@@ -12,6 +16,9 @@ preset's: they get rows of their own.
 """
 
 from __future__ import annotations
+
+import itertools
+import math
 
 import numpy as np
 import pandas as pd
@@ -22,16 +29,46 @@ from kshot_paper.records import Record, by_step_size
 CONFIDENCE = 0.95
 
 
-def _interval(samples: tuple[np.ndarray, ...], statistic, seed: int) -> tuple[float, float]:
-    if any(len(s) < 2 for s in samples):
+def t_interval(values: np.ndarray) -> tuple[float, float]:
+    """The 95 % t interval of the mean of ``values`` (one per seed); NaN below 2 values, the
+    point itself when they do not spread."""
+    v = np.asarray(values, float)
+    if len(v) < 2:
         return float("nan"), float("nan")
-    if all(np.ptp(s) == 0 for s in samples):  # no spread: the interval is the point
-        v = float(statistic(*samples))
-        return v, v
-    res = stats.bootstrap(samples, statistic, confidence_level=CONFIDENCE, n_resamples=9999,
-                          method="percentile", vectorized=False,
-                          rng=np.random.default_rng(seed))
-    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+    half = stats.t.ppf(0.5 + CONFIDENCE / 2, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v))
+    return float(v.mean() - half), float(v.mean() + half)
+
+
+def welch_interval(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Welch's 95 % t interval of mean(a) − mean(b); NaN when a side has one value."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:
+        return float("nan"), float("nan")
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    diff = float(a.mean() - b.mean())
+    if va + vb == 0:
+        return diff, diff
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    half = stats.t.ppf(0.5 + CONFIDENCE / 2, df) * math.sqrt(va + vb)
+    return diff - half, diff + half
+
+
+def permutation_p(a: np.ndarray, b: np.ndarray) -> float:
+    """The exact two-sided permutation p of mean(a) − mean(b): the fraction of all ways to
+    split the pooled seeds into groups of len(a) and len(b) whose |difference| is at least the
+    observed one (3 vs 3: 20 splits, so p is a multiple of 0.05 and never below 0.1)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) == 0 or len(b) == 0:
+        return float("nan")
+    pooled = np.concatenate([a, b])
+    observed = abs(a.mean() - b.mean())
+    hits = total = 0
+    for idx in itertools.combinations(range(len(pooled)), len(a)):
+        mask = np.zeros(len(pooled), bool)
+        mask[list(idx)] = True
+        total += 1
+        hits += abs(pooled[mask].mean() - pooled[~mask].mean()) >= observed - 1e-9
+    return hits / total
 
 
 def paired_differences(record: Record, last: int = 5) -> np.ndarray:
@@ -43,26 +80,28 @@ def paired_differences(record: Record, last: int = 5) -> np.ndarray:
     return (both.value_adapted - both.value_unadapted).to_numpy(float)
 
 
-def within_run_effect(records: list[Record], last: int = 5, seed: int = 0) -> dict:
-    """Mean of θ' − θ over the last evaluations of every seed, with its 95 % interval."""
+def within_run_effect(records: list[Record], last: int = 5) -> dict:
+    """θ' − θ averaged over each seed's last evaluations, then over the seeds, with the t
+    interval over the seed means."""
     diffs = [paired_differences(r, last) for r in records]
-    pooled = np.concatenate(diffs) if diffs else np.zeros(0)
-    low, high = _interval((pooled,), np.mean, seed)
-    return {"effect": "θ' − θ (same run)", "mean": float(pooled.mean()) if len(pooled) else
-            float("nan"), "low": low, "high": high, "n": int(len(pooled)),
-            "seeds": len(records),
+    means = np.array([d.mean() for d in diffs if len(d)], float)
+    low, high = t_interval(means)
+    return {"effect": "θ' − θ (same run)", "mean": float(means.mean()) if len(means) else
+            float("nan"), "low": low, "high": high, "n": int(len(means)),
+            "seeds": len(records), "interval": f"t over {len(means)} seed means", "p": None,
             "per_seed": [round(float(d.mean()), 3) if len(d) else None for d in diffs]}
 
 
-def method_vs_context_only(method: list[Record], context_only: list[Record],
-                           seed: int = 0) -> dict:
-    """Final test return of the method minus that of context only, seeds resampled."""
+def method_vs_context_only(method: list[Record], context_only: list[Record]) -> dict:
+    """Final test return of the method minus that of context only: Welch's interval over the
+    seeds and the exact permutation test's p."""
     a = np.array([r.info["final_eval"]["test/return"] for r in method], float)
     b = np.array([r.info["final_eval"]["test/return"] for r in context_only], float)
     mean = float(a.mean() - b.mean()) if len(a) and len(b) else float("nan")
-    low, high = _interval((a, b), lambda x, y: np.mean(x) - np.mean(y), seed)
+    low, high = welch_interval(a, b)
     return {"effect": "method − context only (final)", "mean": mean, "low": low,
             "high": high, "n": f"{len(a)} vs {len(b)}", "seeds": len(a) + len(b),
+            "interval": f"Welch t over {len(a)} + {len(b)} seeds", "p": permutation_p(a, b),
             "per_seed": [round(float(v), 3) for v in a] + [round(float(v), 3) for v in b]}
 
 

@@ -228,39 +228,49 @@ def fig4_long(records_by_benchmark: dict[str, list[Record]]):
     return fig
 
 
-def adaptation_effect_figure(effects_df):
+def adaptation_effect_figure(effects_df, budgets: dict[str, str] | None = None):
     """Each benchmark's two effects (rows of :func:`kshot_paper.effects.adaptation_effects`)
-    as a point with its 95 % interval, next to the line of no effect: a row per benchmark (each
-    on its own return scale), a column per effect."""
+    as a point with its seed-level 95 % interval (and the permutation p where there is one),
+    next to the line of no effect: a row per benchmark (each on its own return scale, labelled
+    with its budget from ``budgets``: benchmark → words), a column per effect. The numbers
+    sit above each panel, clear of the zero line; a panel without records is left blank."""
     sns.set_theme(style="whitegrid")
     kinds = list(dict.fromkeys(effects_df.effect))
     benches = list(dict.fromkeys(effects_df.benchmark))
+    budgets = budgets or {}
     fig, axes = plt.subplots(max(len(benches), 1), max(len(kinds), 1), squeeze=False,
-                             figsize=(4.8 * max(len(kinds), 1), 1.25 * max(len(benches), 1) + 0.6))
+                             figsize=(4.8 * max(len(kinds), 1), 1.45 * max(len(benches), 1) + 0.8))
     for i, bench in enumerate(benches):
         for j, kind in enumerate(kinds):
             ax = axes[i][j]
             row = effects_df[(effects_df.benchmark == bench) & (effects_df.effect == kind)]
+            head = f"{kind}, 95 % t interval over seeds\n" if i == 0 else ""
+            if j == 0:
+                budget = budgets.get(bench.split(",")[0])
+                ax.set_ylabel(bench + (f"\n{budget}" if budget else ""), rotation=0,
+                              ha="right", va="center", fontsize=9)
+            if row.empty:  # e.g. context only has no step size: nothing to compare
+                ax.set_title(head + "no records", fontsize=7.5)
+                ax.set_xticks([])
+                ax.set_yticks([])
+                for side in ax.spines.values():
+                    side.set_visible(False)
+                continue
             ax.axvline(0, color="k", lw=0.8)
             ax.set_yticks([])
-            if i == 0:
-                ax.set_title(kind + ", 95 % interval", fontsize=10)
-            if j == 0:
-                ax.set_ylabel(bench, rotation=0, ha="right", va="center", fontsize=9)
-            if row.empty:
-                ax.text(0.5, 0.5, "no records", ha="center", va="center",
-                        transform=ax.transAxes, fontsize=8)
-                continue
             r = row.iloc[0]
             lo, hi = r["low"], r["high"]
             err = [[max(r["mean"] - lo, 0)], [max(hi - r["mean"], 0)]] if np.isfinite(lo) \
                 else None
             ax.errorbar([r["mean"]], [0], xerr=err, fmt="o", capsize=4, color="tab:blue")
-            # a side with one seed has no spread to resample: say so instead of "[nan, nan]"
+            # a side with one seed has no spread: say so instead of "[nan, nan]"
             span = f"[{lo:+.3g}, {hi:+.3g}]" if err is not None else "(no interval: one seed)"
-            ax.text(0.99, 0.95, f"{r['mean']:+.3g} {span}, n = {r['n']}",
-                    transform=ax.transAxes, ha="right", va="top", fontsize=7.5)
-            ax.set_ylim(-1, 1.6)
+            p = r.get("p")
+            tail = f", permutation p = {p:.2f}" if p is not None and np.isfinite(p) else ""
+            seeds = "seed" if str(r["n"]) == "1" else "seeds"
+            ax.set_title(f"{head}{r['mean']:+.3g} {span}, n = {r['n']} {seeds}{tail}",
+                         fontsize=7.5)
+            ax.set_ylim(-1, 1)
     for ax in axes[-1]:
         ax.set_xlabel("test-phase return difference")
     fig.tight_layout()

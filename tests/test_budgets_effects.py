@@ -64,19 +64,41 @@ def test_a_constant_paired_difference_has_that_mean_and_a_point_interval():
     recs = [fake_record("kshot", "reparam", s, steps, [v + 3.0 for v in range(10)],
                         list(map(float, range(10)))) for s in (1, 2)]
     eff = effects.within_run_effect(recs, last=4)
-    assert eff["mean"] == 3.0 and eff["low"] == eff["high"] == 3.0 and eff["n"] == 8
+    assert eff["mean"] == 3.0 and eff["low"] == eff["high"] == 3.0 and eff["n"] == 2
 
 
-def test_the_within_run_interval_covers_the_mean_and_shrinks_with_more_evaluations():
-    rng = np.random.default_rng(0)
-    steps = list(range(200))
-    adapted = rng.normal(1.0, 2.0, 200)
-    rec = fake_record("kshot", "reparam", 1, steps, list(adapted), [0.0] * 200)
-    few, many = effects.within_run_effect([rec], last=10), effects.within_run_effect([rec], 200)
-    for e in (few, many):
-        assert e["low"] < e["mean"] < e["high"]
-    assert many["high"] - many["low"] < few["high"] - few["low"]
-    assert many["low"] < 1.0 < many["high"]  # the true effect is inside the 95 % interval
+def test_the_within_run_interval_is_a_t_interval_over_seed_means_not_over_evaluations():
+    """Seeds whose last evaluations average 1, 2 and 3: mean 2, half-width t(0.975, 2)·1/√3;
+    however many evaluations a seed has, n is the number of seeds (before, 5 autocorrelated
+    evaluations a seed were pooled as independent pairs)."""
+    steps = list(range(50))
+    recs = [fake_record("kshot", "reparam", s, steps, [float(s) + (k % 2 - 0.5) for k in steps],
+                        [0.0] * 50) for s in (1, 2, 3)]
+    for last in (4, 50):
+        eff = effects.within_run_effect(recs, last=last)
+        half = 4.302652729911275 / np.sqrt(3)
+        assert eff["n"] == 3 and eff["mean"] == pytest.approx(2.0)
+        assert (eff["low"], eff["high"]) == (pytest.approx(2 - half), pytest.approx(2 + half))
+    assert np.isnan(effects.within_run_effect(recs[:1])["low"])  # one seed: no interval
+
+
+def test_the_permutation_p_is_exact_over_every_split_of_the_seeds():
+    assert effects.permutation_p([4.0, 5, 6], [1.0, 2, 3]) == pytest.approx(0.1)  # 2 of 20
+    assert effects.permutation_p([1.0, 2, 3], [1.0, 2, 3]) == 1.0
+    assert effects.permutation_p([5.0, 1, 3], [2.0, 4, 6]) == pytest.approx(0.7)  # 14 of 20
+
+
+def test_the_committed_cheetah_vel_runs_give_the_seed_level_numbers():
+    """Method − context only on cheetah_vel at 500 k (3 + 3 seeds): the bootstrap's
+    [+3, +55] was too narrow; Welch's interval holds 0 and the permutation p is 0.1."""
+    from kshot_paper.records import load_records
+
+    root = Path(__file__).resolve().parents[1] / "records" / "long" / "cheetah_vel"
+    df = effects.adaptation_effects(load_records(root))
+    row = df[df.effect == "method − context only (final)"].iloc[0]
+    assert row["n"] == "3 vs 3" and row["low"] < 0 < row["high"]
+    assert row["low"] == pytest.approx(-39, abs=3) and row["high"] == pytest.approx(87, abs=3)
+    assert row["p"] == pytest.approx(0.1)
 
 
 def test_method_minus_context_only_uses_final_returns_and_needs_two_seeds_each():
@@ -86,7 +108,10 @@ def test_method_minus_context_only_uses_final_returns_and_needs_two_seeds_each()
     ctx = [fake_record("kshot", "none", s, steps, [0.0, v]) for s, v in ((1, 1.0), (2, 3.0))]
     eff = effects.method_vs_context_only(method, ctx)
     assert eff["mean"] == pytest.approx(12.0 - 2.0)
-    assert eff["low"] <= 10.0 <= eff["high"] and eff["low"] > 0  # all method seeds are higher
+    # Welch: se² = 4/3 + 2/2, df = (7/3)² / ((4/3)²/2 + 1) ≈ 1.95
+    assert (eff["low"], eff["high"]) == (pytest.approx(5.0245, abs=1e-3),
+                                         pytest.approx(14.9755, abs=1e-3))
+    assert eff["p"] == pytest.approx(0.1)  # the observed split is the most extreme of 10
     one = effects.method_vs_context_only(method, ctx[:1])
     assert one["mean"] == pytest.approx(11.0) and np.isnan(one["low"])
 
@@ -128,7 +153,7 @@ def test_the_effects_figure_says_when_one_side_has_a_single_seed_instead_of_prin
             fake_record("kshot", "none", 1, steps, [1.0, 2.0])]
     df = effects.adaptation_effects(recs, last=1)
     fig = plots.adaptation_effect_figure(df)
-    texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+    texts = [ax.get_title().split("\n")[-1] for ax in fig.axes]  # above the panels
     assert not any("nan" in s for s in texts), texts
     assert any(s.startswith("+2 (no interval: one seed), n = 2 vs 1") for s in texts), texts
     assert any(s.startswith("+1 [") for s in texts), texts  # θ' − θ has two seeds
