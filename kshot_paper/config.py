@@ -18,7 +18,7 @@ from __future__ import annotations
 from sacred import Experiment
 
 from kshot_paper.envs.tasks import BENCHMARKS
-from kshot_paper.trainer import PRESET_NAMES, ConfigError, check_keys_and_seed
+from kshot_paper.rules import PRESET_NAMES, ConfigError, check_keys_and_seed
 
 
 class KShotExperiment(Experiment):

@@ -282,3 +282,14 @@ def test_sizes_that_cannot_fit_are_refused_before_anything_is_allocated(key, val
     assert key in part  # the part that needs the most is named by the key that sized it
     grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before  # kB
     assert grown < 200_000
+
+
+def test_reading_a_config_or_a_record_does_not_load_the_trainer_or_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, kshot_paper.config, kshot_paper.records, kshot_paper.rules; "
+            "print(sorted({'torch', 'kshot_paper.trainer'} & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120)
+    assert out.stdout.strip() == "[]"
