@@ -316,10 +316,15 @@ def cli(argv: list[str]) -> None:
                   file=sys.stderr)
             sys.exit(128 + getattr(err, "signum", signal.SIGINT))
         if held:  # it arrived while sacred wrote the final record: the run is complete
-            name = signal.Signals(held[0]).name
-            print(f"{name} arrived as the run finished; its record is complete",
-                  file=sys.stderr)
-            sys.exit(128 + held[0])
+            _exit_complete(held[0])
+    for s in STOP_SIGNALS:  # from here to the exit, one says so instead of killing silently
+        signal.signal(s, lambda signum, frame: _exit_complete(signum))
+
+
+def _exit_complete(signum: int) -> None:
+    name = signal.Signals(signum).name
+    print(f"{name} arrived as the run finished; its record is complete", file=sys.stderr)
+    sys.exit(128 + signum)
 
 
 if __name__ == "__main__":
