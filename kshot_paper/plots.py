@@ -42,34 +42,55 @@ def save(fig, name: str, figures_dir: str | Path = "figures") -> list[Path]:
     return paths
 
 
+#: what the lines of every learning-curve figure are (the legend's title)
+CURVE_KEY = "line: mean over seeds · band: ±1 std (n ≥ 2) · thin: each seed"
+
+
 def learning_curves(records: list[Record], ax, metric: str = "test/return"):
-    """Mean over seeds with a ±1 std band (seaborn), one line per method; the k-th evaluations
-    of a method's seeds are drawn at their mean env steps (``curves(align=True)``)."""
+    """One colour per method (a run kept at another step size β takes its method's colour,
+    dash-dotted): the mean over seeds, a ±1 std band where there are two seeds or more, and
+    each seed as a thin line under it; n in the label. The k-th evaluations of a method's
+    seeds are drawn at their mean env steps (``curves(align=True)``). No legend: the caller
+    places it outside the data (:func:`legend_below`)."""
     df = curves(records, metric, align=True)
     if df.empty:
         ax.text(0.5, 0.5, "no records", ha="center", transform=ax.transAxes)
         return ax
     order = [m for m in METHOD_COLOURS if m in set(df.method)]
     order += sorted(set(df.method) - set(order))
-    # a run kept at another step size (label "..., β = x") takes its method's colour
-    palette = {m: METHOD_COLOURS.get(m.split(", β = ")[0], "grey") for m in order}
-    sns.lineplot(data=df, x="env_steps", y="value", hue="method", hue_order=order,
-                 palette=palette, errorbar="sd", ax=ax, marker="o", markersize=3)
+    for method in order:
+        part = df[df.method == method]
+        colour = METHOD_COLOURS.get(method.split(", β = ")[0], "grey")
+        style = "-." if ", β = " in method else "-"
+        for _, seed in part.groupby("run_id"):
+            ax.plot(seed.env_steps, seed.value, color=colour, lw=0.6, alpha=0.35, ls=style)
+        stats_ = part.groupby("env_steps").value.agg(["mean", "std", "count"])
+        n = part.run_id.nunique()
+        ax.plot(stats_.index, stats_["mean"], color=colour, lw=1.8, ls=style, marker="o",
+                markersize=2.5, label=f"{method} (n = {n})")
+        if n > 1:
+            ax.fill_between(stats_.index, stats_["mean"] - stats_["std"],
+                            stats_["mean"] + stats_["std"], color=colour, alpha=0.15, lw=0)
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("test-phase return (held-out tasks)")
+    ax.set_ylabel("test-phase return (meta-test tasks)")
     return ax
+
+
+def legend_below(ax, fontsize: float = 7.5, ncol: int = 2) -> None:
+    """The axes' legend under it, outside the data, titled with what the lines are."""
+    ax.legend(fontsize=fontsize, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=ncol,
+              frameon=False, title=CURVE_KEY, title_fontsize=fontsize)
 
 
 def fig2_nav2d_learning_curve(records: list[Record], max_score: float):
     sns.set_theme(style="whitegrid")
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(7, 5.4))
     learning_curves(records, ax)
     ax.axhline(max_score, color="k", ls="--", lw=1, label=f"max score ({max_score:.2f})")
     ax.axhline(0.9 * max_score, color="grey", ls=":", lw=1, label="90 % of max score")
-    ax.legend(fontsize=8, loc="lower right")
-    seeds = sorted({r.config.get("seed") for r in records})
-    ax.set_title(f"2D navigation, K={_k(records)} trials × H={_h(records)} steps "
-                 f"(seeds {seeds})")
+    legend_below(ax)
+    ax.set_title(f"2D navigation, quick preset: K={_k(records)} trials × H={_h(records)} steps")
+    fig.tight_layout()
     return fig
 
 
@@ -176,13 +197,14 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
 
 def fig4_benchmark(records: list[Record], benchmark: str):
     sns.set_theme(style="whitegrid")
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(7, 5.4))
     learning_curves(records, ax)
     k, h = _k(records), _h(records)
-    ax.set_title(f"{benchmark}: K={k} trials × H={h} steps")
-    ax.text(0.01, 0.98, f"adaptation data per task: {k * h} steps", transform=ax.transAxes,
-            va="top", fontsize=8, bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
-    ax.legend(fontsize=8, loc="lower right")
+    preset = records[0].config.get("preset") if records else None
+    ax.set_title(f"{benchmark}, {preset} preset: K={k} trials × H={h} steps "
+                 f"({k * h} adaptation steps per task)", fontsize=10)
+    legend_below(ax)
+    fig.tight_layout()
     return fig
 
 
@@ -198,7 +220,7 @@ def fig4_long(records_by_benchmark: dict[str, list[Record]]):
 
     sns.set_theme(style="whitegrid")
     benches = [b for b in ("cheetah_dir", "cheetah_vel", "ant_dir") if b in records_by_benchmark]
-    fig, axes = plt.subplots(1, max(len(benches), 1), figsize=(5.2 * max(len(benches), 1), 4.3),
+    fig, axes = plt.subplots(1, max(len(benches), 1), figsize=(5.4 * max(len(benches), 1), 6.6),
                              squeeze=False)
     for ax, bench in zip(axes[0], benches, strict=False):
         records = records_by_benchmark[bench]
@@ -215,15 +237,15 @@ def fig4_long(records_by_benchmark: dict[str, list[Record]]):
             ax.plot(mean.index, mean.values, ls=":", lw=1.3,
                     color=METHOD_COLOURS[METHOD_LABELS[("kshot", "reparam")]],
                     label="K-shot" + ("" if beta is None else f", β = {beta:g}")
-                    + ": θ before the step")
+                    + f": θ before the step (mean, n = {un.run_id.nunique()})")
         pearl = pearl_curve(bench)
         top = max(r.info.get("env_steps", 0) for r in records)
         pearl = pearl[pearl.env_steps <= top * 1.02]
         ax.plot(pearl.env_steps, pearl.eval_return, "k--", lw=1.2, label=PEARL_LABEL)
-        ax.set_title(f"{bench}: K={_k(records)} × H={_h(records)} adaptation steps",
-                     fontsize=10)
-        ax.legend(fontsize=6.5, loc="best")
-    fig.text(0.01, -0.02, PEARL_CAPTION, fontsize=8, ha="left")
+        ax.set_title(f"{bench}, long preset (500 k env steps): K={_k(records)} × "
+                     f"H={_h(records)} adaptation steps", fontsize=9)
+        legend_below(ax, fontsize=6.5, ncol=1)
+    fig.text(0.01, 0.005, PEARL_CAPTION, fontsize=8, ha="left")
     fig.tight_layout()
     return fig
 

@@ -139,7 +139,9 @@ def test_long_figure_draws_pearl_dashed_and_theta_dotted_per_benchmark(tmp_path)
     for ax in fig.axes:
         labels = {line.get_label(): line for line in ax.get_lines()}
         assert labels[budgets.PEARL_LABEL].get_linestyle() == "--"
-        assert labels["K-shot: θ before the step"].get_linestyle() == ":"
+        assert labels["K-shot: θ before the step (mean, n = 1)"].get_linestyle() == ":"
+        # one seed: its mean line with n in the label, its thin line, and no band
+        assert "K-shot (reparam, eq. 17) (n = 1)" in labels and not ax.collections
         assert max(labels[budgets.PEARL_LABEL].get_xdata()) <= steps[-1] * 1.02
     effs = pd.concat([effects.adaptation_effects(v) for v in recs.values()])
     paths = plots.save(plots.adaptation_effect_figure(effs), "effects", tmp_path)
@@ -181,11 +183,11 @@ def test_runs_at_another_step_size_get_their_own_effect_row_and_theta_line():
 
     fig = plots.fig4_long({"cheetah_dir": recs})
     theta = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":"]
-    assert [ln.get_label() for ln in theta] == ["K-shot: θ before the step"]
+    assert [ln.get_label() for ln in theta] == ["K-shot: θ before the step (mean, n = 1)"]
     assert list(theta[0].get_ydata()) == [0.0, 4.0]  # the preset's run alone, not a mean
     fig = plots.fig4_long({"cheetah_dir": recs[1:]})
     theta = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":"]
-    assert [ln.get_label() for ln in theta] == ["K-shot, β = 0.1: θ before the step"]
+    assert [ln.get_label() for ln in theta] == ["K-shot, β = 0.1: θ before the step (mean, n = 1)"]
 
 
 def test_two_records_of_one_config_are_one_seed_and_the_table_says_so():
