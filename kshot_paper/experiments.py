@@ -391,12 +391,12 @@ def ray_session(address: str | None = None, parallel: int | None = None):
     ray_constants.ENABLE_RAY_CLUSTER = False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     # Ray's token authentication would otherwise write a token into ~/.ray for this private
-    # instance: give it one for this session alone (its own processes inherit it)
-    own_token = not (os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH"))
-    if own_token:
-        import secrets
-
-        os.environ["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
+    # instance: give it one of this process (its own processes inherit it)
+    # (a token already at home, or one the user set, is Ray's to use as it is)
+    own_token = not (os.environ.get("RAY_AUTH_TOKEN") or os.environ.get("RAY_AUTH_TOKEN_PATH")
+                     or (Path.home() / ".ray" / "auth_token").exists())
+    if own_token:  # one per process: Ray's client keeps the first token it loads
+        os.environ["RAY_AUTH_TOKEN"] = _process_token()
     session_dir = None
     try:
         for attempt in range(1, START_TRIES + 1):
@@ -422,6 +422,18 @@ def ray_session(address: str | None = None, parallel: int | None = None):
             os.environ.pop(_LOOPBACK_ENV, None)
         else:
             os.environ[_LOOPBACK_ENV] = saved[0]
+
+
+_TOKEN: list[str] = []
+
+
+def _process_token() -> str:
+    """The auth token of this process's private Ray instances (drawn once)."""
+    if not _TOKEN:
+        import secrets
+
+        _TOKEN.append(secrets.token_hex(32))
+    return _TOKEN[0]
 
 
 def _session_dir(ray) -> Path | None:

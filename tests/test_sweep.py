@@ -219,24 +219,33 @@ def test_ctrl_c_stops_a_background_sweep_and_leaves_the_run_resumable(cluster, t
     lock.release()
 
 
-def test_without_an_address_ray_is_a_private_instance_on_the_loopback(cluster, monkeypatch,
-                                                                     tmp_path):
-    """... that leaves no token in the home folder and no session folder in the temp folder."""
+def test_without_an_address_ray_is_a_private_instance_on_the_loopback(cluster, monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
-    monkeypatch.delenv("RAY_AUTH_TOKEN", raising=False)
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    (tmp_path / "home").mkdir()
     with experiments.ray_session(parallel=1) as ray:  # a cluster is up, and is not joined
         address = ray.get_runtime_context().gcs_address
         cpus = ray.cluster_resources()["CPU"]
         node_ip = ray.nodes()[0]["NodeManagerAddress"]
-        session = experiments._session_dir(ray)
-        assert session.is_dir()
     assert address.startswith("127.0.0.1:") and address != cluster[0]
     assert (cpus, node_ip) == (1, "127.0.0.1")
     assert not ray.is_initialized()  # and it is shut down at the end
-    assert not session.exists() and list((tmp_path / "home").iterdir()) == []
-    assert "RAY_AUTH_TOKEN" not in os.environ
+
+
+def test_a_private_ray_leaves_no_token_at_home_and_no_session_folder(tmp_path):
+    """In a process of its own with an empty home folder (Ray's client keeps the first token
+    it loads, so this process's earlier clusters would decide it here)."""
+    code = ("import json, kshot_paper.experiments as e\n"
+            "with e.ray_session(parallel=1) as ray:\n"
+            "    s = e._session_dir(ray)\n"
+            "    print(json.dumps([str(s), s.is_dir()]))\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env["HOME"] = str(tmp_path / "home")
+    (tmp_path / "home").mkdir()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    session, existed = json.loads(out.stdout.strip().splitlines()[-1])
+    assert existed and not Path(session).exists()
+    assert list((tmp_path / "home").iterdir()) == []
 
 
 def test_a_run_whose_lock_another_sweep_holds_is_not_started(tmp_path):
