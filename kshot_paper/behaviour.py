@@ -22,6 +22,9 @@ import numpy as np
 
 MILESTONES = (100_000, 300_000, 500_000)
 BENCHMARKS = ("cheetah_dir", "cheetah_vel", "ant_dir")
+#: the per-step measures each robot's episodes give (see :func:`episode_measures`)
+CHEETAH_MEASURES = ("x_velocity",)
+ANT_MEASURES = ("x_velocity", "torso_height", "heading")
 DT = 0.05  # seconds per env step on both robots (frame skip × timestep)
 ARTIFACT = "behaviour.json"
 
@@ -45,7 +48,9 @@ def evaluation_measures(benchmark: str, trajectories: list[dict], horizon: int) 
     """One evaluation's measures: ``tasks`` (as evaluated) and, per measure, an array
     ``[task, episode, step]`` (episodes: the K trials, then the test episode; NaN after an
     episode that ended early), encoded by :func:`encode`."""
-    names = list(episode_measures(benchmark, np.zeros((2, 27))))
+    if benchmark not in BENCHMARKS:
+        episode_measures(benchmark, np.zeros((2, 1)))  # the error that names the benchmarks
+    names = ANT_MEASURES if benchmark == "ant_dir" else CHEETAH_MEASURES
     episodes = [[*t["trials"], t["test"]] for t in trajectories]
     out = {name: np.full((len(episodes), len(episodes[0]), horizon), np.nan, np.float32)
            for name in names}

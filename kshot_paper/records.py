@@ -14,6 +14,7 @@ import re
 import shutil
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -275,8 +276,6 @@ def load_records(root: str | Path, status: str | None = "COMPLETED", **match) ->
         try:
             rec = load_record(cfg_path.parent, strict=False)
         except (ValueError, OSError) as err:  # a malformed or unreadable config.json too
-            import warnings
-
             warnings.warn(f"skipped {cfg_path.parent}: {err}", SkippedRecordWarning,
                           stacklevel=2)
             continue
@@ -307,8 +306,6 @@ def unique_configs(recs: list[Record]) -> list[Record]:
         else:
             seen[key] = rec
     if dropped:
-        import warnings
-
         warnings.warn(f"{len(dropped)} duplicate record(s) counted once: " + "; ".join(dropped),
                       DuplicateRecordsWarning, stacklevel=2)
     return list(seen.values())
