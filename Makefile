@@ -5,8 +5,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-from-lock
 PRESET ?= quick
+FIGURES ?=
 
-.PHONY: help env torch-source test reproduce figures bench lock kernel clean-env
+.PHONY: help env torch-source test reproduce figures lab bench lock kernel clean-env
 
 ## List the targets and what each does (this text).
 help:
@@ -45,14 +46,20 @@ torch-source:
 test: $(STAMP)
 	$(PY) -m pytest
 
-## Train every benchmark at PRESET (smoke|quick|paper; default quick, about 3 h) and draw its figures.
+## Train every benchmark at PRESET (smoke|quick|paper; default quick, about 3 h) and draw its
+## figures into runs/PRESET/figures (FIGURES=figures replaces the committed ones).
 reproduce: $(STAMP)
-	$(PY) -m kshot_paper.reproduce --preset $(PRESET)
+	$(PY) -m kshot_paper.reproduce --preset $(PRESET) $(if $(FIGURES),--figures $(FIGURES))
 
 ## Redraw every committed figure from the committed records (about a minute; trains nothing).
 figures: $(STAMP)
-	$(PY) -m kshot_paper.reproduce --only figures --records records/quick
+	$(PY) -m kshot_paper.reproduce --only figures --records records/quick --figures figures
 	$(PY) -m kshot_paper.learner_check figure
+
+## Open JupyterLab on notebooks/ with the project's kernel, "Python (kshot-paper)"; a notebook opened
+## by hand trains at the smoke preset and writes under runs/smoke/.
+lab: $(STAMP)
+	$(VENV)/bin/jupyter lab --notebook-dir=notebooks
 
 ## Time the critic step, the sampler and the environments: runs/bench.json (about 7 min).
 bench: $(STAMP)

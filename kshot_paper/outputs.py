@@ -5,10 +5,10 @@ directory, so a notebook writes to the same place whether it runs under ``make r
 papermill's command line from any folder, or JupyterLab (whose kernel starts in
 ``notebooks/``). A relative path given as a parameter is taken relative to the repository root.
 
-Per preset: training records go to ``runs/<preset>/records/``; the figures of ``quick`` and
-longer presets go to ``figures/``. The ``smoke`` preset (seconds of training, for tests) writes
-everything under ``runs/smoke/`` and is refused any path inside the committed ``figures/`` or
-``records/``.
+Per preset: training records go to ``runs/<preset>/records/`` and figures to
+``runs/<preset>/figures/``; the committed ``figures/`` are written only when a command names them
+(``make figures``, or ``figures_dir="figures"``). The ``smoke`` preset (seconds of training, for
+tests) is refused any path inside the committed ``figures/`` or ``records/``.
 """
 
 from __future__ import annotations
@@ -41,8 +41,9 @@ def records_dir(preset: str, benchmark: str | None = None) -> Path:
 
 
 def figures_dir(preset: str) -> Path:
-    """``figures/`` for every preset but ``smoke``, whose figures go to ``runs/smoke/figures``."""
-    return run_dir(SMOKE) / "figures" if preset == SMOKE else FIGURES
+    """``runs/<preset>/figures``: a batch never overwrites the committed ``figures/`` unless
+    it is given that folder."""
+    return run_dir(preset) / "figures"
 
 
 def published_records(preset: str) -> Path:

@@ -2,9 +2,10 @@
 
 ``make reproduce PRESET=smoke|quick|paper`` calls this. Executed notebooks are written beside
 the run records (``runs/<preset>/executed/``), never over the sources; the sacred records go to
-``runs/<preset>/records/<benchmark>/``. Figures go to ``figures/`` for ``quick`` and ``paper``;
-the ``smoke`` preset (seconds, used by the tests) writes them to ``runs/smoke/figures/`` and is
-refused any output inside ``figures/`` or ``records/`` (``kshot_paper.outputs``). The defaults
+``runs/<preset>/records/<benchmark>/`` and the figures to ``runs/<preset>/figures/``;
+``--figures figures`` replaces the committed ones (``make figures`` does, from the committed
+records). The ``smoke`` preset (seconds, used by the tests) is refused any output inside
+``figures/`` or ``records/`` (``kshot_paper.outputs``). The defaults
 are anchored to the repository, whatever the working directory. A failing notebook
 stops the batch with the failing cell's error and the path of its executed copy.
 """
@@ -87,8 +88,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="smoke | quick | long, strong (MuJoCo only) | paper (default quick)")
     ap.add_argument("--out", default=None, help="records and executed notebooks "
                     "(default runs/<preset>)")
-    ap.add_argument("--figures", default=None, help="figure folder (default figures/, "
-                    "runs/smoke/figures for smoke)")
+    ap.add_argument("--figures", default=None, help="figure folder (default "
+                    "<out>/figures; give figures to replace the committed ones)")
     ap.add_argument("--only", nargs="*", default=None, help="run only these notebooks")
     ap.add_argument("--records", default=None, help="sacred records (default <out>/records); "
                     "e.g. --only figures --records records/quick redraws the committed figures")
@@ -98,8 +99,7 @@ def main(argv: list[str] | None = None) -> None:
     # a path typed on the command line is the shell's (relative to the working directory);
     # the defaults are anchored to the repository
     out = Path(args.out).resolve() if args.out else outputs.run_dir(args.preset)
-    default_fig = out / "figures" if args.preset == "smoke" else outputs.FIGURES
-    figures = Path(args.figures).resolve() if args.figures else default_fig
+    figures = Path(args.figures).resolve() if args.figures else out / "figures"
     records = Path(args.records).resolve() if args.records else out / "records"
     jobs = plan(args.preset, out, figures, args.only, records)
     trains = any(j.name != "figures" for j in jobs)  # only the training notebooks write records

@@ -41,6 +41,35 @@ def test_every_cell_has_a_valid_unique_id(path):
     nbformat.validate(nbformat.reads(path.read_text(), as_version=4))
 
 
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_opens_clean_in_jupyterlab(path):
+    """Opening a notebook and starting its kernel changes nothing a save would write: the file
+    is in the form Jupyter saves (nbformat's JSON and a final newline), and its language_info
+    is the one the kernel reports (JupyterLab writes that on connect), Python's patch version
+    aside."""
+    import nbformat
+    from ipykernel.ipkernel import IPythonKernel
+
+    text = path.read_text()
+    assert text == nbformat.writes(nbformat.reads(text, as_version=4)) + "\n"
+    ours = dict(json.loads(text)["metadata"]["language_info"])
+    kernel = dict(IPythonKernel.language_info)
+    assert ours.pop("version").split(".")[:2] == kernel.pop("version").split(".")[:2]
+    assert ours == kernel
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_a_notebook_run_by_hand_trains_at_the_smoke_preset(path):
+    """Run All in JupyterLab trains for seconds and writes under runs/; only the figures
+    notebook, which trains nothing, defaults to the committed quick records."""
+    nb = json.loads(path.read_text())
+    params = next(c for c in nb["cells"] if "parameters" in c["metadata"].get("tags", []))
+    namespace: dict = {}
+    exec("".join(params["source"]), namespace)
+    assert namespace["preset"] == ("quick" if path.name == "figures.ipynb" else "smoke")
+    assert namespace["figures_dir"] is None  # runs/<preset>/figures (kshot_paper.outputs)
+
+
 def test_every_notebook_the_reproduction_runs_exists():
     jobs = reproduce.plan("smoke", Path("out"), Path("figures_out"))
     assert {j.notebook for j in jobs} == {p.name for p in NOTEBOOKS}

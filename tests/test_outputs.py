@@ -39,7 +39,7 @@ def test_the_root_is_the_repository_whatever_the_working_directory(tmp_path, mon
 def test_preset_defaults(preset):
     fig, rec = outputs.outputs(preset, "nav2d")
     assert rec == ROOT / "runs" / preset / "records" / "nav2d"
-    assert fig == (ROOT / "runs" / "smoke" / "figures" if preset == "smoke" else ROOT / "figures")
+    assert fig == ROOT / "runs" / preset / "figures"  # never the committed figures/ by default
 
 
 @pytest.mark.parametrize("path", ["figures", "figures/sub", "records/quick/nav2d",
@@ -92,3 +92,19 @@ def test_papermill_cli_from_another_folder_changes_nothing_outside_runs(cwd, tmp
     assert (ROOT / "runs" / "smoke" / "bias_summary.json").stat().st_mtime_ns >= t0
     if cwd == "tmp":
         assert list(workdir.iterdir()) == []
+
+
+def test_reproduce_draws_into_runs_unless_told_to_replace_the_committed_figures(monkeypatch):
+    planned = []
+    monkeypatch.setattr(reproduce, "run_jobs", lambda jobs, out: planned.append(jobs) or [])
+    monkeypatch.chdir(ROOT)
+    reproduce.main(["--preset", "quick"])  # what `make reproduce` runs
+    assert {j.parameters["figures_dir"] for j in planned[-1]} == {
+        str(ROOT / "runs" / "quick" / "figures")}
+    # `make figures`: the committed figures from the committed records, and nothing trained
+    reproduce.main(["--only", "figures", "--records", "records/quick", "--figures", "figures"])
+    (job,) = planned[-1]
+    assert job.parameters["figures_dir"] == str(ROOT / "figures")
+    assert job.parameters["records_dir"] == str(ROOT / "records" / "quick")
+    make = (ROOT / "Makefile").read_text()
+    assert "--records records/quick --figures figures" in make
