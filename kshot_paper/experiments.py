@@ -444,6 +444,53 @@ def _session_dir(ray) -> Path | None:
         return None
 
 
+def say(line: str, bar: tqdm | None = None) -> None:
+    """One progress line on stdout (where papermill's ``stdout_file`` streams a notebook's
+    lines to the terminal), the bars cleared around it."""
+    with tqdm.external_write_mode() if bar is not None else contextlib.nullcontext():
+        print(line, flush=True)
+
+
+def _minutes(m: float) -> str:
+    return f"{m:.0f} min" if m >= 1 else f"{60 * m:.0f} s"
+
+
+class SweepProgress:
+    """The lines a sweep prints: how many runs it trains and about how long that takes, then
+    one line per finished run: n of N, what it gave, the time since the start and an estimate
+    of what is left.
+
+    Before a run finishes the estimate comes from ``recorded`` (minutes the runs' COMPLETED
+    records took, None where unknown); after, from this sweep's own pace."""
+
+    def __init__(self, total: int, slots: int, recorded: list[float | None] = (),
+                 clock=time.monotonic):
+        if total < 1 or slots < 1:
+            raise ValueError(f"a sweep's progress needs total ≥ 1 and slots ≥ 1, got "
+                             f"total={total}, slots={slots}")
+        self.total, self.slots, self.clock = total, min(slots, total), clock
+        known = sorted(m for m in recorded if m is not None)
+        self.recorded = known[len(known) // 2] if known else None  # the median
+        self.done = 0
+        self.start = clock()
+
+    def start_line(self) -> str:
+        line = f"training {self.total} runs, {self.slots} at a time"
+        if self.recorded is None:
+            return line + "; the first run to finish sets the estimate"
+        waves = -(-self.total // self.slots)
+        return (line + f"; about {_minutes(waves * self.recorded)} (recorded runs took "
+                f"{_minutes(self.recorded)} each)")
+
+    def finished(self, name: str, what: str) -> str:
+        self.done += 1
+        elapsed = (self.clock() - self.start) / 60
+        left = self.total - self.done
+        tail = (f"about {_minutes(elapsed / self.done * left)} left" if left
+                else "the last one")
+        return f"[{self.done}/{self.total}] {name}: {what} ({_minutes(elapsed)} in; {tail})"
+
+
 @dataclass
 class SweepResult:
     """What a sweep did, per run (aligned with ``specs``): its record, its status
@@ -518,17 +565,22 @@ def sweep(specs: list[RunSpec], store: str | Path, publish_dir: str | Path | Non
             todo.append(i)
         else:
             result.status[i] = "skipped"
+    skipped = [i for i in range(len(specs)) if result.status[i] == "skipped"]
+    if skipped:
+        say(f"skipped {len(skipped)} of {len(specs)} runs, COMPLETED before: "
+            + ", ".join(specs[i].name for i in skipped))
     if not todo:
         return result
     desc = ", ".join(sorted({f"{specs[i].benchmark}/{specs[i].preset}" for i in todo}))
     bar = tqdm(total=len(todo), desc=f"{desc} runs", unit="run")
-    if len(todo) < len(specs):
-        bar.write(f"{len(specs) - len(todo)} runs already COMPLETED, {len(todo)} to run")
     args = (str(store.resolve()), str(Path(publish_dir).resolve()) if publish_dir else None)
     try:
         with ray_session(address, parallel) as ray:
-            bar.write(f"Ray at {ray.get_runtime_context().gcs_address}: "
-                      f"{int(ray.cluster_resources().get('CPU', 0))} CPUs")
+            cpus = int(ray.cluster_resources().get("CPU", 0))
+            say(f"Ray at {ray.get_runtime_context().gcs_address}: {cpus} CPUs", bar)
+            progress = SweepProgress(len(todo), cpus or 1,
+                                     [training_minutes(result.records[i]) for i in skipped])
+            say(progress.start_line(), bar)
             task = ray.remote(num_cpus=1, max_retries=0)(run_one)
             pending: dict = {}  # object ref → spec index
             attempts = [0] * len(specs)
@@ -558,36 +610,37 @@ def sweep(specs: list[RunSpec], store: str | Path, publish_dir: str | Path | Non
                         except ray.exceptions.RayError as err:
                             reason = _reason(err)
                             if attempts[i] <= retries:
-                                bar.write(f"{name}: attempt {attempts[i]} failed "
-                                          f"({reason.splitlines()[0]}); retrying")
+                                say(f"{name}: attempt {attempts[i]} failed "
+                                    f"({reason.splitlines()[0]}); retrying", bar)
                                 submit(i)
                             else:
                                 result.status[i], result.errors[i] = "failed", reason
                                 bar.update(1)
-                                bar.write(f"{name}: FAILED after {attempts[i]} attempts: "
-                                          f"{reason}")
+                                say(progress.finished(name, f"FAILED after {attempts[i]} "
+                                                      f"attempts: {reason}"), bar)
                             continue
                         if out["status"] == "busy":
                             if not any(j == i for _, j in waiting):
                                 who = out["holder"]
-                                bar.write(f"{name}: another sweep runs it (host "
-                                          f"{who.get('host')}, pid {who.get('pid')}); "
-                                          f"waiting for it")
+                                say(f"{name}: another sweep runs it (host "
+                                    f"{who.get('host')}, pid {who.get('pid')}); "
+                                    "waiting for it", bar)
                             waiting.append((time.monotonic() + busy_poll, i))
                             continue
                         result.records[i] = load_record(out["path"])
                         result.status[i] = out["status"]
                         bar.update(1)
                         if out["status"] == "skipped":
-                            bar.write(f"{name}: COMPLETED by another sweep")
+                            say(progress.finished(name, "COMPLETED by another sweep"), bar)
                             continue
                         resumed = (f", resumed from run {Path(out['resumed_from']).name}"
                                    if out["resumed_from"] else "")
-                        bar.write(f"{name}: test return {out['test_return']:.2f} after "
-                                  f"{out['env_steps']} env steps{resumed}")
+                        say(progress.finished(name, f"test return {out['test_return']:.2f} "
+                                              f"after {out['env_steps']} env steps{resumed}"),
+                            bar)
             except KeyboardInterrupt:
                 result.interrupted = True
-                bar.write(f"stopping: {len(pending)} runs get SIGINT and stay resumable")
+                say(f"stopping: {len(pending)} runs get SIGINT and stay resumable", bar)
                 for ref in pending:
                     ray.cancel(ref)
                 # A cancelled ref is ready at once; the run is stopped when its lock is free

@@ -59,6 +59,18 @@ def plan(preset: str, out: Path, figures: Path, only: list[str] | None = None,
     return jobs
 
 
+def ipc_kernel_manager():
+    """A kernel manager whose kernels talk over Unix sockets beside their connection file: no
+    TCP port opens, and ipykernel has no unencrypted-TCP warning to print at every start."""
+    from jupyter_client.manager import AsyncKernelManager
+    from traitlets import CaselessStrEnum
+
+    class IpcKernelManager(AsyncKernelManager):
+        transport = CaselessStrEnum(["tcp", "ipc"], default_value="ipc", config=True)
+
+    return IpcKernelManager
+
+
 def run_jobs(jobs: list[Job], out: Path) -> list[Path]:
     import papermill as pm
 
@@ -72,7 +84,10 @@ def run_jobs(jobs: list[Job], out: Path) -> list[Path]:
         try:
             pm.execute_notebook(str(NOTEBOOKS / job.notebook), str(dst),
                                 parameters=job.parameters, kernel_name=KERNEL,
-                                cwd=str(NOTEBOOKS), progress_bar=True)
+                                cwd=str(NOTEBOOKS), progress_bar=True,
+                                # the notebook's own lines (runs skipped, trained, left)
+                                stdout_file=sys.stdout,
+                                kernel_manager_class=ipc_kernel_manager())
         except pm.PapermillExecutionError as err:
             print(f"\nFAILED: {job.notebook} (cell {err.exec_count}): {err.ename}: {err.evalue}"
                   f"\nexecuted copy with the traceback: {dst}", file=sys.stderr)

@@ -294,3 +294,23 @@ def test_the_temp_file_of_a_run_killed_in_its_first_save_is_removed_when_the_spe
     removed = experiments.remove_dead_temps(spec, tmp_path)
     assert removed == [tmp_path / "1" / ".checkpoint-killed.tmp"]
     assert (tmp_path / "2" / ".checkpoint-killed.tmp").exists()  # its resume removes it
+
+
+def test_sweep_progress_counts_runs_and_estimates_what_is_left():
+    now = [0.0]
+    p = experiments.SweepProgress(5, 2, [30.0, None, 10.0, 20.0], clock=lambda: now[0])
+    # 5 runs on 2 slots are 3 waves of the recorded median, 20 min
+    assert p.start_line() == ("training 5 runs, 2 at a time; about 60 min (recorded runs "
+                              "took 20 min each)")
+    now[0] = 600.0
+    assert p.finished("a", "test return 1.00") == ("[1/5] a: test return 1.00 (10 min in; "
+                                                   "about 40 min left)")
+    now[0] = 900.0
+    assert p.finished("b", "x").endswith("(15 min in; about 22 min left)")
+    for name in "cde":
+        line = p.finished(name, "x")
+    assert line.startswith("[5/5] e") and line.endswith("the last one)")
+    fresh = experiments.SweepProgress(1, 4)
+    assert fresh.slots == 1 and "first run to finish sets the estimate" in fresh.start_line()
+    with pytest.raises(ValueError, match="total=0"):
+        experiments.SweepProgress(0, 2)

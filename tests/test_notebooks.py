@@ -1,6 +1,9 @@
 """Every notebook runs through papermill at the smoke preset and writes valid figures."""
 
+import contextlib
+import io
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -89,10 +92,36 @@ def smoke_reproduction(tmp_path_factory, pytestconfig):
     out = tmp_path_factory.mktemp("reproduce")
     figures = out / "figures"
     capman = pytestconfig.pluginmanager.getplugin("capturemanager")
+    terminal = _Tee()
     with capman.global_and_fixture_disabled():
         print("\n  smoke reproduction: every notebook through papermill", flush=True)
-        reproduce.main(["--preset", "smoke", "--out", str(out), "--figures", str(figures)])
+        with contextlib.redirect_stdout(terminal):
+            reproduce.main(["--preset", "smoke", "--out", str(out), "--figures", str(figures)])
+    (out / "terminal.txt").write_text(terminal.getvalue())
     return out, figures
+
+
+class _Tee(io.StringIO):
+    """Kept, and passed on to the real stdout."""
+
+    def write(self, text):
+        sys.__stdout__.write(text)
+        return super().write(text)
+
+
+def test_the_terminal_shows_each_notebook_and_each_run_of_a_batch(smoke_reproduction):
+    """What `make reproduce` prints: every notebook as it starts, then per training notebook
+    how many runs it trains and one line per finished run (n of N, its return, time left)."""
+    out, _ = smoke_reproduction
+    text = (out / "terminal.txt").read_text()
+    jobs = reproduce.plan("smoke", out, out / "figures")
+    lines = text.splitlines()
+    started = [line.split(" -> ")[0] for line in lines if ".ipynb -> " in line]
+    assert started == [f"[{i}/{len(jobs)}] {j.notebook}" for i, j in enumerate(jobs, start=1)]
+    assert sum(line.startswith("training 6 runs, ") for line in lines) == 4  # nav2d, 3 MuJoCo
+    finished = [line for line in lines if line.startswith("[") and "/6] " in line
+                and ".ipynb" not in line]
+    assert len(finished) == 4 * 6 and all("test return" in line for line in finished)
 
 
 def test_smoke_reproduction_writes_every_figure_as_a_valid_image(smoke_reproduction):
@@ -147,3 +176,18 @@ def test_long_reproduction_trains_only_the_mujoco_benchmarks_then_draws(tmp_path
     assert [j.name for j in jobs] == ["mujoco_cheetah_dir", "mujoco_cheetah_vel",
                                       "mujoco_ant_dir", "figures"]
     assert all(j.parameters["preset"] == preset for j in jobs)
+
+
+def test_a_successful_batch_prints_no_warning_or_error(tmp_path):
+    """The kernels run over Unix sockets (no unencrypted-TCP warning at each start), and
+    nothing else in a good run says WARNING or ERROR."""
+    import subprocess
+
+    proc = subprocess.run([sys.executable, "-m", "kshot_paper.reproduce", "--preset", "smoke",
+                           "--only", "bias_analysis", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    said = [line for line in (proc.stdout + proc.stderr).splitlines()
+            if "WARNING" in line or "ERROR" in line or "without encryption" in line]
+    assert not said, said
+    assert "[1/1] bias_analysis.ipynb" in proc.stdout

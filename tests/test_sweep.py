@@ -147,6 +147,10 @@ def test_a_smoke_sweep_runs_every_run_on_the_cluster_and_reports_each(cluster, s
         name = f"{rec.config['method']}_seed{rec.config['seed']}_n_iterations-8"
         ret = rec.info["final_eval"]["test/return"]
         assert f"{name}: test return {ret:.2f} after {rec.info['env_steps']} env steps" in out
+    assert "training 3 runs, 2 at a time" in out
+    counted = sorted(line.split("]")[0] + "]" for line in out.splitlines()
+                     if line.startswith("[") and "/3] " in line)
+    assert counted == ["[1/3]", "[2/3]", "[3/3]"]  # n of N, each run once
     assert out.strip().splitlines()[-1] == "3 runs: 3 completed, 0 failed, 0 skipped"
 
 
@@ -157,6 +161,8 @@ def test_a_second_sweep_over_the_same_store_runs_nothing(cluster, smoke_sweep):
     code, out = _finish(_sweep(cluster, store, "kshot=2", "random=1"))
     assert code == 0, out
     assert out.strip().splitlines()[-1] == "3 runs: 0 completed, 0 failed, 3 skipped"
+    assert ("skipped 3 of 3 runs, COMPLETED before: kshot_seed1_n_iterations-8, "
+            "kshot_seed2_n_iterations-8, random_seed1_n_iterations-8") in out
     assert "Ray at" not in out  # nothing to run: Ray was not even joined
     assert sorted(p.name for p in store.iterdir()) == before
 

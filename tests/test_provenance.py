@@ -1,0 +1,72 @@
+"""Every committed record names the code that trained it: a commit on main, from a clean tree.
+
+Two groups are older than that rule and are listed here by name, so a new record cannot join
+them unnoticed: the quick records and two nav2d probes were trained before records named their
+commit, and six long records name commits that never reached main (the README says which).
+"""
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RECORDS = ROOT / "records"
+
+#: trained before ``run.info["code"]`` existed
+NO_COMMIT = {"quick/nav2d", "quick/cheetah_dir", "quick/cheetah_vel", "quick/ant_dir",
+             "probes/nav2d/twin_check_s3", "probes/nav2d/twin_fh_clock_s1"}
+#: trained at commits that are not on main (their code cannot be checked out)
+NOT_ON_MAIN = {"long/cheetah_dir/kshot_seed1_inner_lr-0.1", "long/cheetah_dir/random_seed1",
+               "long/cheetah_dir/random_seed2", "long/cheetah_vel/kshot_seed1_inner_lr-0.1",
+               "long/cheetah_vel/random_seed1", "long/cheetah_vel/random_seed2"}
+
+
+def _records() -> list[Path]:
+    return sorted(p.parent for p in RECORDS.rglob("run.json"))
+
+
+def _name(run_dir: Path) -> str:
+    return str(run_dir.relative_to(RECORDS))
+
+
+def _listed_without_commit(name: str) -> bool:
+    return any(name == g or name.startswith(g + "/") for g in NO_COMMIT)
+
+
+def _git(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True)
+
+
+def test_every_record_names_a_commit_and_a_clean_tree_or_is_listed():
+    assert len(_records()) > 100
+    unlisted = []
+    for run_dir in _records():
+        code = json.loads((run_dir / "info.json").read_text()).get("code") or {}
+        name = _name(run_dir)
+        if not code.get("commit"):
+            if not _listed_without_commit(name):
+                unlisted.append(f"{name}: names no commit")
+        elif code.get("uncommitted_changes") is not False:
+            unlisted.append(f"{name}: trained from a tree with uncommitted changes")
+        elif _listed_without_commit(name):
+            unlisted.append(f"{name}: names a commit, so drop it from NO_COMMIT")
+    assert not unlisted, "\n".join(unlisted)
+
+
+def test_every_named_commit_is_on_main_or_is_listed():
+    if _git("rev-parse", "--is-shallow-repository").stdout.strip() != "false":
+        pytest.skip("a shallow clone holds no history to find the records' commits in")
+    wrong = []
+    for run_dir in _records():
+        commit = (json.loads((run_dir / "info.json").read_text()).get("code") or {}).get("commit")
+        if not commit:
+            continue
+        on_main = _git("merge-base", "--is-ancestor", commit, "HEAD").returncode == 0
+        name = _name(run_dir)
+        if on_main == (name in NOT_ON_MAIN):
+            wrong.append(f"{name}: commit {commit[:10]} is " + (
+                "on main, so drop it from NOT_ON_MAIN" if on_main else "not on main"))
+    assert not wrong, "\n".join(wrong)
+    assert NOT_ON_MAIN <= {_name(p) for p in _records()}  # no stale entry
