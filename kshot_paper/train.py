@@ -1,8 +1,9 @@
 """Command-line entry point: ``python -m kshot_paper.train with nav2d quick seed=1``.
 
-Sacred's own command line, so ``print_config`` and ``-F DIR`` work as usual. Observers that
-need a package the lock does not install (``-m/--mongo_db`` needs pymongo, ``-s/--sql``
-sqlalchemy, ...) are refused with a message before sacred tries to import it.
+Sacred's own command line, so ``print_config``, ``-F DIR`` and ``-s sqlite:///runs.db`` (the
+lock installs SQLAlchemy) work as usual. Observers that need a package the lock does not
+install (``-m/--mongo_db`` needs pymongo, ``-t`` tinydb, ...) are refused with a message
+before sacred tries to import it. Checkpoints are written only beside a file observer's record.
 When no observer is named on the command line, runs are recorded by a FileStorageObserver into
 ``runs/`` (only here: tests and notebooks calling ``ex.run`` write nothing by surprise).
 

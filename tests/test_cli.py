@@ -67,3 +67,21 @@ def test_a_run_record_says_where_it_trained(tmp_path):
     machine = records.load_record(obs.dir).info["machine"]
     assert machine["device"] == "cpu" and machine["torch"] == torch.__version__
     assert machine["python"] == platform.python_version() and machine["cpu"]
+
+
+def test_sacreds_sql_observer_records_a_run_in_sqlite(tmp_path):
+    """``-s sqlite:///runs.db`` (SQLAlchemy is in the lock) records the run, its config and its
+    result; with ``-F DIR`` beside it the files (metrics, checkpoints) are kept as well."""
+    import json
+    import sqlite3
+
+    cmd = [sys.executable, "-m", "kshot_paper.train", "-l", "ERROR", "-s", "sqlite:///runs.db",
+           "-F", "files", "with", "nav2d", "smoke", "seed=7", "progress=False"]
+    subprocess.run(cmd, check=True, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    with sqlite3.connect(tmp_path / "runs.db") as db:
+        (status, config, result), = db.execute("select status, config, result from run")
+    assert status == "COMPLETED" and json.loads(config)["seed"] == 7
+    (run_dir,) = [p for p in (tmp_path / "files").iterdir() if p.name != "_sources"]
+    files = json.loads((run_dir / "info.json").read_text())  # the id the database gave
+    assert result == pytest.approx(files["final_eval"]["test/return"])
+    assert not (tmp_path / "runs").exists()  # an observer was named: no default runs/
