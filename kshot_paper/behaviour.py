@@ -16,7 +16,11 @@ yaw of the torso's quaternion (entries 1–4), in radians.
 
 from __future__ import annotations
 
+import argparse
 import base64
+import json
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -115,3 +119,68 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
     sign = np.array([_direction(t) for t in tasks])
     return {"trial_sign": float(np.mean(np.sign(trials) == sign[:, None])),
             "test_sign": float(np.mean(np.sign(test) == sign))}
+
+
+def reevaluate(run_dir, record_dir=None, n_eval_tasks: int | None = None) -> tuple[str, dict]:
+    """One new evaluation of a run's checkpoint, as :func:`evaluation_measures` plus
+    ``reevaluated``: the code that ran it and the returns it gave (``test/return``, and
+    ``test/return_unadapted`` of θ). Keyed by the checkpoint's env steps.
+
+    The trials are drawn anew from the checkpoint's random state, so they are not the ones
+    the run's own last evaluation drew; with ``record_dir`` the record's config must be the
+    checkpoint's (refused, naming the keys that differ, before anything runs)."""
+    from kshot_paper.checkpoint import load_trainer
+    from kshot_paper.train import code_version
+
+    config = (json.loads((Path(record_dir) / "config.json").read_text())
+              if record_dir is not None else None)
+    extra = {} if n_eval_tasks is None else {"n_eval_tasks": int(n_eval_tasks)}
+    trainer = load_trainer(run_dir, config, **extra)
+    cfg = trainer.cfg
+    if cfg["benchmark"] not in BENCHMARKS:
+        episode_measures(cfg["benchmark"], np.zeros((2, 1)))  # the error naming the benchmarks
+    metrics, trajectories = trainer.evaluate()
+    out = evaluation_measures(cfg["benchmark"], trajectories, cfg["horizon"])
+    out["reevaluated"] = {"code": code_version(),
+                          **{k: metrics[k] for k in ("test/return", "test/return_unadapted")}}
+    return str(trainer.env_steps), out
+
+
+def add_to_record(record_dir, steps: str, evaluation: dict) -> Path:
+    """Write ``evaluation`` into the record's ``behaviour.json`` under ``steps``; an evaluation
+    the run itself kept there is never replaced (ValueError)."""
+    path = Path(record_dir) / ARTIFACT
+    kept = json.loads(path.read_text()) if path.exists() else {}
+    if steps in kept and "reevaluated" not in kept[steps]:
+        raise ValueError(f"{path} already holds the run's own evaluation at {steps} env steps")
+    kept[steps] = evaluation
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(kept))
+    tmp.replace(path)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m kshot_paper.behaviour",
+        description="Evaluate a run's checkpoint once more and keep what its trials and test "
+                    "episodes did, in its record's behaviour.json")
+    ap.add_argument("run_dir", type=Path, help="the folder that holds the run's checkpoint.pt")
+    ap.add_argument("record_dir", type=Path,
+                    help="the run's published record (its config must be the checkpoint's)")
+    ap.add_argument("--tasks", type=int, default=None,
+                    help="evaluation tasks (default: the run's n_eval_tasks)")
+    args = ap.parse_args(argv)
+    if args.tasks is not None and args.tasks < 1:
+        ap.error(f"--tasks must be ≥ 1, got {args.tasks}")
+    steps, evaluation = reevaluate(args.run_dir, args.record_dir, args.tasks)
+    path = add_to_record(args.record_dir, steps, evaluation)
+    benchmark = json.loads((args.record_dir / "config.json").read_text())["benchmark"]
+    said = ", ".join(f"{k} {v:.2f}" for k, v in measures(benchmark, evaluation).items())
+    print(f"{path}: evaluation at {steps} env steps, test return "
+          f"{evaluation['reevaluated']['test/return']:.1f}; {said}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -190,6 +190,29 @@ def load_checkpoint(run_dir_or_file: str | os.PathLike, config: dict | None = No
     return state
 
 
+#: config keys a loaded trainer may change: they size no network and no buffer of the run
+EVALUATION_OVERRIDES = {"n_eval_tasks"}
+
+
+def load_trainer(run_dir_or_file: str | os.PathLike, config: dict | None = None, **overrides):
+    """The trainer of a checkpoint, on the CPU, ready to evaluate; nothing is written.
+
+    ``config`` is checked as in :func:`load_checkpoint` (a record's config: refused when it
+    differs). ``overrides`` replace keys of :data:`EVALUATION_OVERRIDES` only."""
+    from kshot_paper.trainer import KShotTrainer
+
+    bad = sorted(set(overrides) - EVALUATION_OVERRIDES)
+    if bad:
+        raise ValueError(f"a loaded trainer may change only {sorted(EVALUATION_OVERRIDES)}, "
+                         f"got {bad}")
+    state = load_checkpoint(run_dir_or_file, config)
+    cfg = {**state["config"], **overrides, "resume": None, "checkpoint_dir": None,
+           "progress": False, "device": "cpu"}
+    trainer = KShotTrainer(cfg)
+    trainer.load_state_dict(state["trainer"])
+    return trainer
+
+
 def verified_bytes(path: Path) -> bytes:
     """The checkpoint's bytes without its checksum trailer, refusing by name a file whose
     bytes do not match it. A file from before the checksum (a bare zip) is taken as it is."""

@@ -41,21 +41,14 @@ def load_trainer(run_dir: str | Path, n_eval_tasks: int | None = None):
     """The trainer of a run's checkpoint (``run_dir`` holds ``checkpoint.pt``), ready to evaluate.
 
     ``n_eval_tasks`` replaces the run's number of evaluation tasks (it changes no network)."""
-    from kshot_paper.checkpoint import load_checkpoint
-    from kshot_paper.trainer import KShotTrainer
+    from kshot_paper.checkpoint import load_trainer as load
 
-    state = load_checkpoint(run_dir)
-    cfg = dict(state["config"])
-    if cfg["adaptation"] == "none":
+    if n_eval_tasks is not None and int(n_eval_tasks) < 1:
+        raise ValueError(f"n_eval_tasks must be ≥ 1, got {n_eval_tasks}")
+    trainer = load(run_dir, **({} if n_eval_tasks is None else {"n_eval_tasks": int(n_eval_tasks)}))
+    if trainer.cfg["adaptation"] == "none":
         raise ValueError(f"{run_dir}: its run trained with adaptation 'none', which has no step "
                          "size; sweep a run of eq. (17) or eq. (12)")
-    if n_eval_tasks is not None:
-        if int(n_eval_tasks) < 1:
-            raise ValueError(f"n_eval_tasks must be ≥ 1, got {n_eval_tasks}")
-        cfg["n_eval_tasks"] = int(n_eval_tasks)
-    cfg.update(resume=None, checkpoint_dir=None, progress=False, device="cpu")
-    trainer = KShotTrainer(cfg)
-    trainer.load_state_dict(state["trainer"])
     return trainer
 
 

@@ -1,6 +1,7 @@
 """The per-step measures of the trials and test episodes, checked against the simulator."""
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -180,3 +181,53 @@ def test_the_behaviour_figure_draws_a_row_per_method_and_a_panel_per_task(benchm
     with pytest.raises(ValueError, match="no record with behaviour measures"):
         plots.behaviour_figure({"x": Record(Path("c"), {}, {}, "COMPLETED",
                                             pd.DataFrame(), None)}, benchmark)
+
+
+def _smoke_run(tmp_path, bench="cheetah_dir", **updates):
+    from sacred.observers import FileStorageObserver
+
+    from kshot_paper import records
+    from kshot_paper.train import ex
+
+    obs = FileStorageObserver(str(tmp_path / "runs"))
+    ex.observers.append(obs)
+    try:
+        ex.run(named_configs=[bench, "smoke"], config_updates={"progress": False, **updates},
+               options={"--loglevel": "ERROR"})
+    finally:
+        ex.observers.remove(obs)
+    return Path(obs.dir), records.publish(obs.dir, tmp_path / "pub", trajectories=False)
+
+
+def test_a_checkpoint_evaluated_again_gives_velocities_its_rewards_agree_with(tmp_path):
+    """HalfCheetahForwardBack pays d·v − 0.05‖a‖² a step, so a test episode's return is at
+    most Σ d·v over its steps; the re-evaluation joins the record's own final one without
+    replacing it."""
+    run_dir, pub = _smoke_run(tmp_path)
+    own = json.loads((pub / behaviour.ARTIFACT).read_text())
+    steps, ev = behaviour.reevaluate(run_dir, pub, n_eval_tasks=3)
+    v = behaviour.decode(ev["x_velocity"])
+    assert v.shape == (3, 3, 20)  # tasks × (K = 2 trials + the test) × the smoke horizon
+    sign = np.array([behaviour._direction(t) for t in ev["tasks"]])
+    bound = float(np.mean((sign[:, None] * v[:, -1]).sum(axis=1)))
+    assert ev["reevaluated"]["test/return"] <= bound + 0.05  # float16 velocities
+    assert ev["reevaluated"]["code"].keys() >= {"commit", "uncommitted_changes"}
+    with pytest.raises(ValueError, match="the run's own evaluation"):
+        behaviour.add_to_record(pub, steps, ev)
+    behaviour.add_to_record(pub, steps + "-again", ev)  # another key: kept beside
+    kept = json.loads((pub / behaviour.ARTIFACT).read_text())
+    assert kept[steps] == own[steps] and kept[steps + "-again"]["reevaluated"]
+
+
+def test_a_record_of_another_config_is_refused_before_evaluating(tmp_path):
+    from kshot_paper.checkpoint import CheckpointError
+
+    run_dir, pub = _smoke_run(tmp_path)
+    cfg = json.loads((pub / "config.json").read_text())
+    (pub / "config.json").write_text(json.dumps({**cfg, "seed": cfg["seed"] + 1}))
+    with pytest.raises(CheckpointError, match="seed"):
+        behaviour.reevaluate(run_dir, pub)
+    from kshot_paper.checkpoint import load_trainer
+
+    with pytest.raises(ValueError, match="may change only"):
+        load_trainer(run_dir, hidden=[8])
