@@ -14,7 +14,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from kshot_paper.records import Record, load_records, off_preset_step_size, unique_configs
+from kshot_paper.records import (
+    SHORT_LABELS,
+    Record,
+    load_records,
+    off_preset_step_size,
+    unique_configs,
+)
 
 PEARL_CSV = Path(__file__).with_name("data") / "pearl_x35f.csv"
 PEARL_LABEL = "PEARL (reimplementation x35f/meta_rl, 1 seed)"
@@ -83,14 +89,6 @@ def _mean_std(v: np.ndarray) -> str:
     return f"{v.mean():.0f} ± {v.std(ddof=1):.0f}"
 
 
-#: the README table's method names, in its row order (key: config ``method``, ``adaptation``)
-SHORT_LABELS = {
-    ("kshot", "reparam"): "K-shot (eq. 17)",
-    ("kshot", "score"): "score function (eq. 12)",
-    ("kshot", "none"): "context only",
-    ("oracle", "none"): "oracle",
-    ("random", "none"): "random",
-}
 LONG_BENCHMARKS = ("cheetah_dir", "cheetah_vel", "ant_dir")
 
 

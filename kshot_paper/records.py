@@ -20,13 +20,17 @@ from pathlib import Path
 
 import pandas as pd
 
-METHOD_LABELS = {
-    ("kshot", "reparam"): "K-shot (reparam, eq. 17)",
-    ("kshot", "score"): "score function (eq. 12)",
-    ("kshot", "none"): "context only (no adaptation)",
-    ("oracle", "none"): "oracle (true task)",
-    ("random", "none"): "random",
+#: every method's names, in the tables' row order (key: config ``method``, ``adaptation``):
+#: the label of figures and summaries, and the short one of the README's tables
+METHOD_NAMES: dict[tuple[str, str], tuple[str, str]] = {
+    ("kshot", "reparam"): ("K-shot (reparam, eq. 17)", "K-shot (eq. 17)"),
+    ("kshot", "score"): ("score function (eq. 12)", "score function (eq. 12)"),
+    ("kshot", "none"): ("context only (no adaptation)", "context only"),
+    ("oracle", "none"): ("oracle (true task)", "oracle"),
+    ("random", "none"): ("random", "random"),
 }
+METHOD_LABELS = {key: label for key, (label, _) in METHOD_NAMES.items()}
+SHORT_LABELS = {key: short for key, (_, short) in METHOD_NAMES.items()}
 
 
 @dataclass

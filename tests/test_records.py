@@ -353,3 +353,13 @@ def test_a_run_kept_at_another_step_size_than_its_presets_says_so_in_its_label()
     assert records.method_label(quick) == "K-shot (reparam, eq. 17)"
     assert records.method_label({**long, "adaptation": "none", "inner_lr": 0.1}) == \
         "context only (no adaptation)"
+
+
+def test_every_method_a_sweep_trains_has_its_names_in_the_one_table():
+    from kshot_paper import budgets, experiments
+    from kshot_paper.records import METHOD_NAMES, SHORT_LABELS
+
+    for name in experiments.METHODS:
+        cfg = experiments.expected_config(experiments.RunSpec("cheetah_dir", "quick", name, 1))
+        assert (cfg["method"], cfg["adaptation"]) in METHOD_NAMES, name
+    assert budgets.SHORT_LABELS is SHORT_LABELS
