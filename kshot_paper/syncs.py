@@ -1,0 +1,117 @@
+"""Host–device synchronisations of a training iteration, counted on the CPU.
+
+On a GPU every read of a tensor's value by Python (``.item()``, ``bool(t)``, ``float(t)``,
+``int(t)``, ``.tolist()``, ``.numpy()``) and every ``.cpu()`` waits for the device to finish
+what it was given. On the CPU these calls cost nothing, so they go unnoticed; this module
+counts them while the code runs, by wrapping those methods of ``torch.Tensor``, and attributes
+each to the package's line that made it (the innermost frame in ``kshot_paper``, outside this
+module). Command line::
+
+    python -m kshot_paper.syncs --benchmark cheetah_dir --preset long   # one iteration
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+from collections import Counter
+from pathlib import Path
+
+import torch
+
+#: the tensor methods that hand a value to Python (each waits for the device there)
+SYNC_METHODS = ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__")
+_PACKAGE = Path(__file__).resolve().parent
+_HERE = Path(__file__).resolve()
+
+
+def _site() -> str:
+    """``file:line (function)`` of the innermost package frame that is not this module."""
+    frame = sys._getframe(2)
+    while frame is not None:
+        path = Path(frame.f_code.co_filename)
+        if path != _HERE and _PACKAGE in path.parents:
+            return f"{path.relative_to(_PACKAGE.parent)}:{frame.f_lineno} ({frame.f_code.co_name})"
+        frame = frame.f_back
+    return "outside kshot_paper"
+
+
+@contextlib.contextmanager
+def counting_syncs():
+    """Within the block, count every :data:`SYNC_METHODS` call on a tensor by call site; yields
+    the :class:`collections.Counter`. A call made inside another counted one (``tolist`` on a
+    tensor that itself reads items) counts once."""
+    counts: Counter = Counter()
+    originals = {name: getattr(torch.Tensor, name) for name in SYNC_METHODS}
+    depth = [0]
+
+    def wrap(name, original):
+        def counted(self, *args, **kwargs):
+            if depth[0] == 0:
+                counts[(name, _site())] += 1
+            depth[0] += 1
+            try:
+                return original(self, *args, **kwargs)
+            finally:
+                depth[0] -= 1
+        return counted
+
+    try:
+        for name, original in originals.items():
+            setattr(torch.Tensor, name, wrap(name, original))
+        yield counts
+    finally:
+        for name, original in originals.items():
+            setattr(torch.Tensor, name, original)
+
+
+def iteration_syncs(benchmark: str, preset: str, warmup: int = 1, **updates) -> Counter:
+    """The syncs of one training iteration at ``benchmark`` × ``preset``, after ``warmup``
+    iterations (the first fills the replay buffer, whose updates then run)."""
+    from kshot_paper.config import resolved_config
+    from kshot_paper.trainer import KShotTrainer
+
+    cfg = resolved_config([benchmark, preset], {"progress": False, **updates})
+    trainer = KShotTrainer(cfg)
+    for _ in range(warmup):
+        trainer.iterate()
+    with counting_syncs() as counts:
+        trainer.iterate()
+    return counts
+
+
+def report(counts: Counter, top: int = 15) -> str:
+    total = sum(counts.values())
+    by_method = Counter()
+    for (name, _), n in counts.items():
+        by_method[name] += n
+    lines = [f"{total} host syncs: " + ", ".join(f"{m} {n}" for m, n in by_method.most_common()),
+             "", "| syncs | call | where |", "| --- | --- | --- |"]
+    lines += [f"| {n} | {name} | {site} |" for (name, site), n in counts.most_common(top)]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from kshot_paper.rules import PRESET_NAMES
+
+    ap = argparse.ArgumentParser(prog="python -m kshot_paper.syncs",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--benchmark", default="cheetah_dir",
+                    choices=["nav2d", "cheetah_dir", "cheetah_vel", "ant_dir"])
+    ap.add_argument("--preset", default="quick", choices=list(PRESET_NAMES))
+    ap.add_argument("--top", type=int, default=15, help="call sites to list (default 15)")
+    args = ap.parse_args(argv)
+    from kshot_paper.config import check_preset
+
+    try:
+        check_preset(args.benchmark, args.preset)
+    except ValueError as err:
+        ap.error(str(err))
+    counts = iteration_syncs(args.benchmark, args.preset)
+    print(f"{args.benchmark} {args.preset}, one iteration: {report(counts, args.top)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
