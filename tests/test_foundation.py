@@ -114,6 +114,18 @@ def test_make_help_lists_every_documented_target():
                          timeout=30, check=True).stdout
     documented = re.findall(r"^## .*\n(?:[A-Z_]+ [?:]?=.*\n)*([a-z][a-z-]*):",
                             (ROOT / "Makefile").read_text(), flags=re.M)
-    assert {"help", "env", "test", "reproduce", "figures", "bench", "lock"} <= set(documented)
+    assert {"help", "env", "test", "reproduce", "figures", "lab", "bench", "lock"} <= set(
+        documented)
     for target in documented:
         assert re.search(rf"^  make {target} +\S", out, flags=re.M), target
+
+
+def test_make_lab_opens_the_notebooks_folder_and_make_figures_names_the_committed_one():
+    def dry(target):
+        return subprocess.run(["make", "-n", "-o", ".venv/.installed-from-lock", target],
+                              cwd=ROOT, capture_output=True, text=True, timeout=30,
+                              check=True).stdout
+
+    assert "jupyter lab --notebook-dir=notebooks" in dry("lab")
+    assert "--figures figures" in dry("figures")
+    assert "--figures" not in dry("reproduce")  # runs/<preset>/figures unless FIGURES= says
