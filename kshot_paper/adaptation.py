@@ -99,7 +99,8 @@ def reparam_adaptation_objective(
     alpha_temp: float,
     mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Eq. (15) on D: (1/|D|) Σ_i [Q(s_i, a_i|c_i) − α log π_θ(a_i|s_i, c_i)], a_i = μ_θ(ε_i).
+    """The per-task reference of eq. (15) on D: (1/|D|) Σ_i [Q(s_i, a_i|c_i) − α log π_θ(a_i|s_i,
+    c_i)], a_i = μ_θ(ε_i); training runs :func:`reparam_adaptation_objectives`, tested against it.
 
     The reparameterized soft value (eq. (6) of a = μ_θ(ε; s|c)) of π_θ on one task's trial
     buffer D, reusing the stored noise ε_i of the trial phase (so a_i = μ_θ(ε_i; s_i|c_i) is the
@@ -138,7 +139,8 @@ def score_adaptation_objective(
     alpha_temp: float,
     mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Eq. (12): surrogate (1/N) Σ_i log π_θ(a_i|s_i, c_i) · (Q(s_i, a_i|c_i) − α log π_θ)_⊥.
+    """The per-task reference of eq. (12): surrogate (1/N) Σ_i log π_θ(a_i|s_i, c_i) ·
+    (Q(s_i, a_i|c_i) − α log π_θ)_⊥; training runs :func:`score_adaptation_objectives`.
 
     Its gradient is the score-function (VPG) estimate (12) of ∇_θ J^SAC for the stored actions
     a_i (given by their pre-tanh values, treated as fixed samples). The ⊥ is the explicit
@@ -231,9 +233,6 @@ def adapt(
     return {name: params[name] + inner_lr * g for name, g in zip(names, grads, strict=True)}
 
 
-#: The inner objective of each ``estimator``: eq. (15)'s reparameterized sum (the paper's
-#: eq. (17)) or eq. (12)'s score-function surrogate.
-INNER_OBJECTIVES = {"reparam": reparam_adaptation_objective, "score": score_adaptation_objective}
 
 
 @dataclass(frozen=True)
@@ -267,7 +266,7 @@ class AdaptationStep:
 def _check_adaptation(step: AdaptationStep, data: TrialBuffers, what: str) -> Params:
     """Validate a step on N tasks' buffers (both :func:`adapt_tasks` paths); returns θ."""
     _check_inner_lr(step.inner_lr)
-    if step.estimator not in INNER_OBJECTIVES:
+    if step.estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be 'reparam' or 'score', got {step.estimator!r}")
     n_tasks = data.obs.shape[0]
     for name, t in (("context", data.context), ("actions_noise", data.noise),
@@ -282,13 +281,10 @@ def _check_adaptation(step: AdaptationStep, data: TrialBuffers, what: str) -> Pa
 
 
 def adapt_task(theta: Params, step: AdaptationStep, data: TrialBuffers) -> Params:
-    """Eq. (11): θ' = θ + inner_lr ∇_θ E_{s∼D, a∼π_θ}[Q(s, a|c) − α log π_θ(a|s, c)] on one task.
-
-    Eq. (5)'s step with J^SAC (eq. (6)) as the inner objective, on one trial buffer D (``data``
-    of one task, ``[M, ·]``); its gradient is eq. (15)'s reparameterized estimate (the paper's
-    eq. (17)) or eq. (12)'s score-function one, as ``step.estimator`` says.
-    """
-    inner = INNER_OBJECTIVES[step.estimator]
+    """The per-task reference of eq. (11) on one trial buffer D (``data`` of one task,
+    ``[M, ·]``): :func:`adapt` with the estimator's per-task reference objective; training runs
+    :func:`adapt_task_group`, tested against it."""
+    inner = ESTIMATORS[step.estimator].reference
 
     def objective(params):
         return inner(params, step.policy, step.q_net, data.obs, data.context, data.noise,
@@ -309,13 +305,8 @@ def adapt_tasks_reference(
     first_order: bool = False,
     mask: torch.Tensor | None = None,
 ) -> Params:
-    """Eq. (17): θ'_i = U(θ, D_i) for the N tasks of a meta-batch, one :func:`adapt_task` each.
-
-    Algorithm 1, line 6: each task i is adapted from the policy's own θ on its own trial buffer
-    D_i with eq. (15)'s reparameterized gradient on the stored ε (``estimator="score"``: eq.
-    (12)'s instead). The plain loop, which the fast :func:`adapt_tasks` must agree with; same
-    arguments and return.
-    """
+    """The plain per-task loop of eq. (17), one :func:`adapt_task` each: the test oracle that
+    :func:`adapt_tasks` must agree with (same arguments and return)."""
     step = AdaptationStep(policy, q_net, inner_lr, alpha_temp, estimator, first_order)
     data = TrialBuffers(obs, context, actions_noise, mask)
     theta = _check_adaptation(step, data, "adapt_tasks_reference")
@@ -340,9 +331,11 @@ def adapt_tasks(
     first_order: bool = False,
     mask: torch.Tensor | None = None,
 ) -> Params:
-    """Fast path of eq. (17) (``estimator="reparam"``; ``"score"``: eq. (12)): θ'_i = U(θ, D_i).
+    """Eq. (17): θ'_i = U(θ, D_i) for the N tasks of a meta-batch (``estimator="score"``: eq.
+    (12)'s step instead).
 
-    Each task i is adapted from the policy's own θ on its own trial buffer D_i.
+    Algorithm 1, line 6: each task i is adapted from the policy's own θ on its own trial buffer
+    D_i with eq. (15)'s reparameterized gradient on the stored ε.
 
     Many steps are taken with one forward and one backward pass: θ is expanded to copies
     θ_1..θ_G (a view, ∂θ_i/∂θ = I), task i's objective J_i is evaluated under θ_i only (batched
@@ -373,43 +366,93 @@ def adapt_tasks(
     data = TrialBuffers(obs, context, actions_noise, mask)
     theta = _check_adaptation(step, data, "adapt_tasks")
     group = max(1, ROWS_PER_PASS // max(1, obs.shape[1]))
-    parts = [_adapt_task_group(theta, step, data[start:start + group])
+    parts = [adapt_task_group(theta, step, data[start:start + group])
              for start in range(0, obs.shape[0], group)]
     if len(parts) == 1:
         return parts[0]
     return {k: torch.cat([part[k] for part in parts]) for k in theta}
 
 
-def _adapt_task_group(theta: Params, step: AdaptationStep, data: TrialBuffers) -> Params:
-    """θ'_i = θ_i + inner_lr ∇J_i(θ_i) for a group of tasks, one forward and one backward."""
+def adapt_task_group(theta: Params, step: AdaptationStep, data: TrialBuffers) -> Params:
+    """Eq. (11) for a group of tasks: θ'_i = θ_i + inner_lr ∇_θ E_{s∼D_i, a∼π_θ}[Q(s, a|c) −
+    α log π_θ(a|s, c)], one forward and one backward pass for all of them.
+
+    θ is expanded to copies θ_1..θ_G (views, ∂θ_i/∂θ = I) and :func:`adapt` (eq. (5)) steps on
+    Σ_i J_i(θ_i), the estimator's objective of each task under its own copy, whose gradient in
+    θ_i is ∇J_i alone."""
     n = data.obs.shape[0]
-    names = list(theta)
-    with torch.enable_grad():
+    objectives = ESTIMATORS[step.estimator].objectives
+    with torch.enable_grad():  # the copies carry the graph even where the caller has none
         copies = {k: v.unsqueeze(0).expand(n, *v.shape) for k, v in theta.items()}
-        per_task = _batched_adaptation_objectives(copies, step, data)
-        grads = torch.autograd.grad(per_task.sum(), [copies[k] for k in names],
-                                    create_graph=not step.first_order)
-    if step.first_order:
-        grads = [g.detach() for g in grads]
-    return {k: copies[k] + step.inner_lr * g for k, g in zip(names, grads, strict=True)}
+
+    def summed(params: Params) -> torch.Tensor:
+        return objectives(params, step.policy, step.q_net, data.obs, data.context, data.noise,
+                          step.alpha_temp, data.mask).sum()
+
+    return adapt(copies, summed, step.inner_lr, first_order=step.first_order)
 
 
-def _batched_adaptation_objectives(
-    stacked_params: Params, step: AdaptationStep, data: TrialBuffers
+def reparam_adaptation_objectives(
+    stacked_params: Params, policy: nn.Module, q_net: nn.Module, obs: torch.Tensor,
+    context: torch.Tensor, eps: torch.Tensor, alpha_temp: float,
+    mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``[N]``: fast path of eqs. (15)/(12): task i's :func:`reparam_adaptation_objective` or
-    :func:`score_adaptation_objective` under its own θ_i = ``stacked_params[·][i]``."""
-    policy, obs, context = step.policy, data.obs, data.context.detach()
-    if step.estimator == "reparam":
-        action, log_prob, _ = batched_policy(policy, stacked_params, obs, context, data.noise)
-        q = _critic_values(step.q_net, obs, action, context)
-        return soft_value_objective(q, log_prob, step.alpha_temp, data.mask, dim=1)
-    pre_tanh = data.noise.detach()
+    """Eq. (15) per task: ``[N]``, task i's (1/|D_i|) Σ_j [Q(s_ij, a_ij|c_ij) − α log π_θi(a_ij|
+    s_ij, c_ij)], a_ij = μ_θi(ε_ij), under its own θ_i = ``stacked_params[·][i]``.
+
+    The reparameterized soft value of eq. (6) on each task's trial buffer, the stored noise ε
+    reused (a_ij is the stored action at the current θ): the sum inside eq. (17). Its gradient is
+    eq. (17)'s inner gradient, its Hessian the unbiased eq. (16). Q is evaluated with ψ and the
+    contexts detached, so only θ receives gradient. Shapes: ``obs`` ``[N, M, obs_dim]``,
+    ``context`` ``[N, M, context_dim]``, ``eps`` ``[N, M, act_dim]``, ``mask`` ``[N, M]``."""
+    context = context.detach()
+    action, log_prob, _ = batched_policy(policy, stacked_params, obs, context, eps)
+    q = _critic_values(q_net, obs, action, context)
+    return soft_value_objective(q, log_prob, alpha_temp, mask, dim=1)
+
+
+def score_adaptation_objectives(
+    stacked_params: Params, policy: nn.Module, q_net: nn.Module, obs: torch.Tensor,
+    context: torch.Tensor, pre_tanh: torch.Tensor, alpha_temp: float,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Eq. (12) per task: ``[N]``, task i's surrogate (1/M) Σ_j log π_θi(a_ij|s_ij, c_ij) ·
+    (Q(s_ij, a_ij|c_ij) − α log π_θi)_⊥ under its own θ_i.
+
+    Its gradient is the score-function (VPG) estimate of ∇_θ J^SAC for the stored actions (given
+    by their pre-tanh values, fixed samples); the ⊥ is the ``.detach()`` of the weight, so only
+    the gradient is meaningful. Differentiated a second time it gives eq. (14), which misses the
+    ∇log π ∇log π^T and entropy terms of the true Hessian (:mod:`kshot_paper.bias`)."""
+    context, pre_tanh = context.detach(), pre_tanh.detach()
     log_prob = batched_policy_log_prob(policy, stacked_params, obs, context, pre_tanh)
     action = policy.action_bias + policy.action_scale * torch.tanh(pre_tanh)
-    q = _critic_values(step.q_net, obs, action, context)
-    weight = soft_value_target(q, log_prob, step.alpha_temp).detach()  # the ⊥ of eq. (12)
-    return masked_mean(log_prob * weight, data.mask, dim=1)
+    q = _critic_values(q_net, obs, action, context)
+    weight = soft_value_target(q, log_prob, alpha_temp).detach()  # the ⊥ of eq. (12)
+    return masked_mean(log_prob * weight, mask, dim=1)
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """One estimator of the adaptation gradient: everything the step needs to know of it.
+
+    ``objectives`` is the per-task objective over stacked parameters that training runs
+    (``[N]``), ``reference`` its one-task version, the test oracle; ``noise`` names the stored
+    sample of the trial phase it reads (``"eps"``: the ε of a = μ_θ(ε); ``"pre_tanh"``: the
+    action before its tanh); ``equation`` is the paper's number of the step it gives."""
+
+    objectives: Callable[..., torch.Tensor]
+    reference: Callable[..., torch.Tensor]
+    noise: str
+    equation: str
+
+
+#: The adaptation estimators by their ``adaptation`` config value.
+ESTIMATORS: dict[str, Estimator] = {
+    "reparam": Estimator(reparam_adaptation_objectives, reparam_adaptation_objective, "eps",
+                         "17"),
+    "score": Estimator(score_adaptation_objectives, score_adaptation_objective, "pre_tanh",
+                       "12"),
+}
 
 
 # --------------------------------------------------------------------------- N policies at once

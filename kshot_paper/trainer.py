@@ -291,13 +291,13 @@ class KShotTrainer:
         if self.cfg["adaptation"] == "none":
             return self.stacked_theta(trial.n_tasks)
         estimator = self.cfg["adaptation"]
-        noise = trial.eps if estimator == "reparam" else trial.pre_tanh
+        noise = getattr(trial, adapt_eqs.ESTIMATORS[estimator].noise)  # ε or the pre-tanh action
         first_order = self.cfg["first_order"] if create_graph is None else not create_graph
         adapted = adapt_eqs.adapt_tasks(
             self.policy, self.q_net, trial.obs, trial.context, noise,
             inner_lr=self.cfg["inner_lr"], alpha_temp=self.alpha,
             estimator=estimator, first_order=first_order, mask=trial.valid)
-        eq = "17" if estimator == "reparam" else "12"
+        eq = adapt_eqs.ESTIMATORS[estimator].equation
         check_finite(self._at(f"the adaptation step θ' (eq. {eq})"),
                      **{f"θ'[{k}]": v.detach() for k, v in adapted.items()})
         return adapted
@@ -583,8 +583,8 @@ class KShotTrainer:
         if adaptation == "none":
             params = stacked
         else:
-            noise = noise[:, trial]
-            if adaptation == "score":
+            noise = noise[:, trial]  # the replay keeps ε; an estimator of pre-tanh actions
+            if adapt_eqs.ESTIMATORS[adaptation].noise == "pre_tanh":  # gets them from it
                 noise = self.policy(obs[:, trial], ctx[:, trial], noise)[2].detach()
             params = adapt_eqs.adapt_tasks(
                 self.policy, self.q_net, obs[:, trial], ctx[:, trial], noise,

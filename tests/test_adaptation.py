@@ -387,3 +387,30 @@ def test_mismatched_parameter_names_raise():
     unstacked = dict(theta)
     with pytest.raises(ValueError, match="stacked parameter"):
         batched_policy(policy, unstacked, obs, ctx, eps)
+
+
+@pytest.mark.parametrize("estimator", ["reparam", "score"])
+def test_each_estimators_stacked_objective_is_its_reference_per_task(estimator):
+    """Eq. (15) and Eq. (12) as training runs them (``[N]`` over stacked θ_i) equal the
+    one-task references task by task, where each θ_i differs; the noise each reads is a field
+    of the sampler's phases."""
+    from dataclasses import fields
+
+    from kshot_paper.adaptation import ESTIMATORS
+    from kshot_paper.sampler import Phase
+
+    est = ESTIMATORS[estimator]
+    policy, q_net = make_nets()
+    obs, ctx, eps, pre_tanh = make_data(policy, n=3, m=4)
+    noise = eps if est.noise == "eps" else pre_tanh
+    g = torch.Generator().manual_seed(3)
+    stacked = {k: v.detach().unsqueeze(0) + 0.1 * torch.randn(3, *v.shape, generator=g,
+                                                                dtype=v.dtype)
+               for k, v in theta_of(policy).items()}
+    mask = torch.tensor([[True] * 4, [True, True, False, True], [True, False, False, False]])
+    together = est.objectives(stacked, policy, q_net, obs, ctx, noise, ALPHA_TEMP, mask)
+    alone = [est.reference({k: v[i] for k, v in stacked.items()}, policy, q_net, obs[i],
+                           ctx[i], noise[i], ALPHA_TEMP, mask[i]) for i in range(3)]
+    torch.testing.assert_close(together, torch.stack(alone))
+    assert est.noise in {f.name for f in fields(Phase)}
+    assert est.equation == {"reparam": "17", "score": "12"}[estimator]
