@@ -19,6 +19,7 @@ from kshot_paper.records import (
     Record,
     load_records,
     off_preset_step_size,
+    takes_a_step,
     unique_configs,
 )
 
@@ -106,7 +107,7 @@ def _row_key(config: dict) -> tuple[int, float]:
 def _row_label(config: dict, n: int) -> str:
     key = _method_key(config)
     label = SHORT_LABELS.get(key, f"{key[0]}/{key[1]}")
-    if key[1] in ("reparam", "score"):
+    if takes_a_step(config):
         beta = off_preset_step_size(config)
         label += (f", β = {config['inner_lr']:g}" if beta is None
                   else f", β = {beta:g} (off preset)")
@@ -127,7 +128,7 @@ def readme_rows(benchmark: str, records: list[Record], budgets=BUDGETS) -> list[
         cells = [benchmark, _row_label(recs[0].config, n)]
         for b in budgets:
             cells.append(_mean_std(np.array([_at(r, "test/return", b) for r in recs])))
-        adapts = _method_key(recs[0].config)[1] in ("reparam", "score")
+        adapts = takes_a_step(recs[0].config)
         cells.append(_mean_std(np.array([_at(r, "test/return_unadapted", budgets[-1])
                                          for r in recs])) if adapts else "")
         rows.append(cells)

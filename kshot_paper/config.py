@@ -18,7 +18,7 @@ from __future__ import annotations
 from sacred import Experiment
 
 from kshot_paper.envs.tasks import BENCHMARKS
-from kshot_paper.rules import PRESET_NAMES, ConfigError, check_keys_and_seed
+from kshot_paper.rules import ADAPTATIONS, PRESET_NAMES, ConfigError, check_keys_and_seed
 
 
 class KShotExperiment(Experiment):
@@ -163,10 +163,11 @@ TUNED: dict[str, dict] = {
 
 def preset_inner_lr(benchmark: str, preset: str | None, adaptation: str) -> float:
     """The adaptation step size a preset gives ``adaptation`` (0.1, the paper's, unless the
-    preset sets ``inner_lr``, or ``score_inner_lr`` for eq. (12) alone)."""
+    preset sets ``inner_lr``, or the adaptation's own key, ``score_inner_lr`` for eq. (12))."""
     p = PRESETS.get(benchmark, {}).get(preset, {}) if preset is not None else {}
     lr = p.get("inner_lr", 0.1)
-    return p.get("score_inner_lr", lr) if adaptation == "score" else lr
+    key = getattr(ADAPTATIONS.get(adaptation), "step_size_key", None)
+    return p.get(key, lr) if key else lr
 
 
 def resolved_config(named_configs: list[str], updates: dict | None = None) -> dict:

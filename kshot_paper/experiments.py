@@ -50,12 +50,14 @@ from kshot_paper.checkpoint import (
 )
 from kshot_paper.records import Record, load_record, load_records, matches
 from kshot_paper.records import publish as publish_record
+from kshot_paper.rules import ADAPTATIONS
 
 #: method name → (named configs, config updates) on top of ``<benchmark> <preset>``.
+#: The K-shot rows are the adaptations' (:data:`kshot_paper.rules.ADAPTATIONS`), "kshot" the
+#: config's default one (eq. (17)).
 METHODS: dict[str, tuple[tuple[str, ...], dict]] = {
-    "kshot": ((), {}),
-    "score": ((), {"adaptation": "score"}),
-    "none": ((), {"adaptation": "none"}),
+    **{a.sweep_name: ((), {} if name == "reparam" else {"adaptation": name})
+       for name, a in ADAPTATIONS.items()},
     "oracle": (("oracle",), {}),
     "random": (("random",), {}),
 }

@@ -33,9 +33,11 @@ import pandas as pd
 import torch
 
 from kshot_paper.checkpoint import load_checkpoint
+from kshot_paper.rules import ADAPTATIONS
 from kshot_paper.trainer import KShotTrainer
 
-ESTIMATORS = ("reparam", "score")
+#: the adaptations that take a step (each has an estimator of its gradient)
+ESTIMATORS = tuple(name for name, a in ADAPTATIONS.items() if a.step_size_key is not None)
 INNER_LRS = (0.1, 0.03, 0.01, 0.003)
 
 
@@ -117,17 +119,14 @@ def step_curvature(trainer: KShotTrainer, batch: dict, ctx_all: torch.Tensor, es
     theta = {n: p.detach().clone().requires_grad_(True)
              for n, p in trainer.policy.named_parameters()}
     alpha = float(trainer.alpha)
-    if estimator == "reparam":
-        def fn():
-            return adapt_eqs.reparam_adaptation_objective(theta, trainer.policy,
-                                                          trainer.q_net, obs, ctx, eps, alpha)
-    else:
+    est = adapt_eqs.ESTIMATORS[estimator]
+    noise = eps
+    if est.noise == "pre_tanh":  # the stored action's pre-tanh value, from that ε
         with torch.no_grad():
-            pre_tanh = trainer.policy(obs, ctx, eps)[2]
+            noise = trainer.policy(obs, ctx, eps)[2]
 
-        def fn():
-            return adapt_eqs.score_adaptation_objective(theta, trainer.policy, trainer.q_net,
-                                                        obs, ctx, pre_tanh, alpha)
+    def fn():
+        return est.reference(theta, trainer.policy, trainer.q_net, obs, ctx, noise, alpha)
     return extreme_eigenvalue(fn, list(theta.values()), iterations, seed)
 
 

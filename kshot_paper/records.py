@@ -20,12 +20,13 @@ from pathlib import Path
 
 import pandas as pd
 
+from kshot_paper.rules import ADAPTATIONS
+
 #: every method's names, in the tables' row order (key: config ``method``, ``adaptation``):
-#: the label of figures and summaries, and the short one of the README's tables
+#: the label of figures and summaries, and the short one of the README's tables. The K-shot
+#: rows are the adaptations' own (:data:`kshot_paper.rules.ADAPTATIONS`).
 METHOD_NAMES: dict[tuple[str, str], tuple[str, str]] = {
-    ("kshot", "reparam"): ("K-shot (reparam, eq. 17)", "K-shot (eq. 17)"),
-    ("kshot", "score"): ("score function (eq. 12)", "score function (eq. 12)"),
-    ("kshot", "none"): ("context only (no adaptation)", "context only"),
+    **{("kshot", name): (a.label, a.short) for name, a in ADAPTATIONS.items()},
     ("oracle", "none"): ("oracle (true task)", "oracle"),
     ("random", "none"): ("random", "random"),
 }
@@ -69,11 +70,16 @@ def method_label(config: dict) -> str:
     return label
 
 
+def takes_a_step(config: dict) -> bool:
+    """Whether a run's adaptation takes a gradient step (it has a step size)."""
+    adaptation = ADAPTATIONS.get(config.get("adaptation", "reparam"))
+    return adaptation is not None and adaptation.step_size_key is not None
+
+
 def off_preset_step_size(config: dict) -> float | None:
     """An adapting run's ``inner_lr`` when it is not the one its preset gives that adaptation
     now (a run kept from before a preset changed), else None."""
-    if config.get("adaptation") not in ("reparam", "score") or config.get("preset") is None \
-            or "inner_lr" not in config:
+    if not takes_a_step(config) or config.get("preset") is None or "inner_lr" not in config:
         return None
     from kshot_paper.config import preset_inner_lr
 

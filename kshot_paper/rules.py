@@ -62,6 +62,29 @@ def _number_in(low: float, high: float = math.inf) -> Rule:
 _FLAG = Rule("it must be true or false", lambda v: isinstance(v, bool))
 _PATH = Rule("give a path (a string) or None", lambda v: v is None or (isinstance(v, str) and v))
 PRESET_NAMES = ("smoke", "quick", "paper", "long", "strong")
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """What the package says about one ``adaptation`` value, torch-free (its estimator's
+    objectives are in :data:`kshot_paper.adaptation.ESTIMATORS`): the K-shot method's label in
+    figures, its short label in the README's tables, the method name a sweep gives it, and the
+    preset key of its own step size (None: it takes no step; a preset without the key gives
+    ``inner_lr``)."""
+
+    label: str
+    short: str
+    sweep_name: str
+    step_size_key: str | None
+
+
+#: every ``adaptation``, in the tables' row order
+ADAPTATIONS: dict[str, Adaptation] = {
+    "reparam": Adaptation("K-shot (reparam, eq. 17)", "K-shot (eq. 17)", "kshot", "inner_lr"),
+    "score": Adaptation("score function (eq. 12)", "score function (eq. 12)", "score",
+                        "score_inner_lr"),
+    "none": Adaptation("context only (no adaptation)", "context only", "none", None),
+}
 SEED_LIMIT = 2**32  # sacred seeds numpy's global generator, which takes [0, 2**32)
 
 # Every key of the sacred config (kshot_paper/config.py) and what it allows; validate_config
@@ -74,7 +97,7 @@ CONFIG_RULES: dict[str, Rule] = {
     "seed": Rule("it must be an integer in [0, 2**32 - 1]",
                  lambda v: _integer(v) and 0 <= v < SEED_LIMIT),
     "method": _choice("kshot", "oracle", "random"),
-    "adaptation": _choice("reparam", "score", "none"),
+    "adaptation": _choice(*ADAPTATIONS),
     "outer_estimator": _choice("critic", "reinforce"),
     "first_order": _FLAG,
     **dict.fromkeys(("trials", "horizon", "n_tasks", "n_iterations", "critic_updates",

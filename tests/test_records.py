@@ -363,3 +363,16 @@ def test_every_method_a_sweep_trains_has_its_names_in_the_one_table():
         cfg = experiments.expected_config(experiments.RunSpec("cheetah_dir", "quick", name, 1))
         assert (cfg["method"], cfg["adaptation"]) in METHOD_NAMES, name
     assert budgets.SHORT_LABELS is SHORT_LABELS
+
+
+def test_the_adaptations_table_and_the_estimators_name_the_same_steps():
+    """Every adaptation with a step size has an estimator of its gradient and the others none,
+    so a new estimator is its Estimator (adaptation.py) and its Adaptation (rules.py)."""
+    from kshot_paper.adaptation import ESTIMATORS
+    from kshot_paper.config import resolved_config
+    from kshot_paper.rules import ADAPTATIONS
+
+    stepping = {name for name, a in ADAPTATIONS.items() if a.step_size_key is not None}
+    assert stepping == set(ESTIMATORS) and "none" in ADAPTATIONS
+    for name in ADAPTATIONS:
+        assert resolved_config(["cheetah_dir", "quick"], {"adaptation": name})["adaptation"] == name
