@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -419,7 +420,8 @@ FIGURE_KEYS = {"batch_transitions", "critic_updates", "replay_meta_updates"}
 def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
                   long_records: Path = Path("records/long"), figures_dir="figures"):
     """``figures/learner_check.png``: per benchmark, the mean test return over its seeds of
-    every rung that changes only the batch or the update ratio (band: the seeds' range, n in
+    every rung that changes only the batch or the update ratio, and of the strong preset's
+    oracle (band: the seeds' range, n in
     the legend), the reference dashed, PEARL's own 5-seed mean ± std as a grey band, over the
     first 100 k env steps."""
     import matplotlib.pyplot as plt
@@ -440,7 +442,8 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
         groups: dict[tuple, list] = {}
         for rec in recs:
             key = rung_key(rec, base)
-            if key[:1] == (("reference", "sac"),) or {k for k, _ in key} <= FIGURE_KEYS:
+            if (key[:1] == (("reference", "sac"),) or {k for k, _ in key} <= FIGURE_KEYS
+                    or key == strong_key(bench)):
                 groups.setdefault(key, []).append(rec)
         colours = iter(plt.get_cmap("tab10").colors)
         for key in sorted(groups, key=lambda k: (k[:1] == (("reference", "sac"),), k)):
@@ -449,7 +452,8 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
             ref = key and key[0][0] == "reference"
             colour = "black" if ref else next(colours)
             ax.plot(x[keep], mean[keep], "--" if ref else "-", color=colour, marker="o",
-                    markersize=3, label=f"{rung_label(key)} (n = {len(groups[key])})")
+                    markersize=3,
+                    label=textwrap.fill(f"{rung_label(key)} (n = {len(groups[key])})", 64))
             if len(groups[key]) > 1:
                 ax.fill_between(x[keep], lo[keep], hi[keep], color=colour, alpha=0.12)
         pearl = logs[(logs.method == "pearl") & (logs.benchmark == bench)]
