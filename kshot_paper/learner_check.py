@@ -476,6 +476,35 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
     return paths
 
 
+def behaviour_figure(probes: Path = PROBES, figures_dir="figures") -> list[Path]:
+    """``figures/behaviour_cheetah_dir_strong.png``: what the K trials and the test episode of
+    the strong preset's learners do on cheetah_dir, per seed (rows: K-shot at each step size it
+    was trained with, then the oracle), from the records' ``behaviour.json``."""
+    import matplotlib.pyplot as plt
+
+    from kshot_paper.plots import behaviour_figure as draw
+    from kshot_paper.plots import save
+    from kshot_paper.records import load_records
+
+    keys = strong_key()
+    rows = {}
+    ours = [r for r in load_records(Path(probes) / "cheetah_dir") if "algo" not in r.config]
+    for rec in sorted(ours, key=lambda r: (r.config["method"] != "kshot", -r.config["inner_lr"],
+                                           r.config["seed"])):
+        same = {k: rec.config.get(k) for k, _ in keys} == dict(keys)
+        if same and rec.behaviour and (rec.config["method"], rec.config["adaptation"]) != (
+                "kshot", "none"):  # context only has no strong run yet
+            what = ("oracle" if rec.config["method"] == "oracle"
+                    else f"K-shot, β = {rec.config['inner_lr']:g}")
+            rows[f"{what}, seed {rec.config['seed']}"] = rec
+    if not rows:
+        raise ValueError(f"no strong-preset record with behaviour.json under {probes}")
+    fig = draw(rows, "cheetah_dir", n_tasks=2)
+    paths = save(fig, "behaviour_cheetah_dir_strong", figures_dir)
+    plt.close(fig)
+    return paths
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m kshot_paper.learner_check",
                                  description=__doc__.split("\n\n")[0])
@@ -494,7 +523,8 @@ def main(argv: list[str] | None = None) -> int:
     doc = sub.add_parser("docs", help="rewrite the ladder tables of docs/learner.md from the "
                          "records")
     doc.add_argument("--file", type=Path, default=Path("docs/learner.md"))
-    fig = sub.add_parser("figure", help="draw figures/learner_check.png from the records")
+    fig = sub.add_parser("figure", help="draw figures/learner_check.png and "
+                         "behaviour_cheetah_dir_strong.png from the records")
     fig.add_argument("--benchmarks", nargs="+", default=["cheetah_dir", "ant_dir"],
                      choices=list(MUJOCO))
     args = ap.parse_args(argv)
@@ -505,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.file}: " + (f"rewrote the {', '.join(changed)} tables" if changed
                                   else "the tables already match the records"))
     elif args.command == "figure":
-        print("\n".join(map(str, ladder_figure(tuple(args.benchmarks)))))
+        print("\n".join(map(str, ladder_figure(tuple(args.benchmarks)) + behaviour_figure())))
     if args.command == "reference":
         run_references(args.benchmark, args.seed or args.seeds, args.algo,
                        publish_dir=args.publish_dir,

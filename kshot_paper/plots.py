@@ -163,8 +163,12 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
     picks = _behaviour_tasks(benchmark, first[key]["tasks"], n_tasks)
     fig, axes = plt.subplots(len(rows), len(picks), figsize=(3.4 * len(picks), 2.6 * len(rows)),
                              squeeze=False, sharex=True, sharey=True)
+    keys = [key if key in rec.behaviour else max(rec.behaviour, key=int) for _, rec in rows]
+    same = len(set(keys)) == 1  # else each row says its evaluation's env steps
     for r, (label, rec) in enumerate(rows):
-        ev = rec.behaviour[key if key in rec.behaviour else max(rec.behaviour, key=int)]
+        ev = rec.behaviour[keys[r]]
+        if not same:
+            label = f"{label}, {int(keys[r]) // 1000} k"
         v = bh.decode(ev["x_velocity"])
         for c, i in enumerate(picks):
             ax, task = axes[r, c], ev["tasks"][i]
@@ -189,8 +193,9 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
                frameon=False, bbox_to_anchor=(0.5, -0.02))
-    fig.suptitle(f"{benchmark}: what the K trials and the test episode do "
-                 f"(evaluation at {int(key) // 1000} k env steps)", fontsize=10)
+    when = f"evaluation at {int(key) // 1000} k env steps" if same else "env steps per row"
+    fig.suptitle(f"{benchmark}: what the K trials and the test episode do ({when})",
+                 fontsize=10)
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     return fig
 

@@ -150,3 +150,25 @@ def test_a_resumed_runs_cost_counts_only_the_env_steps_its_process_made():
                                                 "resumed_from": {"iteration": 10}})
     assert _per_100k(whole) == (pytest.approx(9.0 * 1e5 / 100_800), "cpu")
     assert _per_100k(resumed) == (pytest.approx(9.0 * 1e5 / 88_800), "cpu")
+
+
+def test_the_behaviour_figure_has_a_row_per_strong_learner_and_says_when_none(tmp_path):
+    """A row for every strong-preset K-shot and oracle record that kept behaviour.json (each
+    row's label names its evaluation's env steps when they differ), and a clear error for a
+    folder with none."""
+    import json
+
+    from PIL import Image
+
+    from kshot_paper import learner_check as lc
+
+    paths = lc.behaviour_figure(figures_dir=tmp_path)
+    assert paths[0].name == "behaviour_cheetah_dir_strong.png"
+    with Image.open(paths[0]) as im:
+        assert im.size[1] > im.size[0]  # one row per learner and seed: taller than wide
+    strong = [p for p in (lc.PROBES / "cheetah_dir").iterdir()
+              if (p / "behaviour.json").exists()
+              and json.loads((p / "config.json").read_text()).get("encoder_every") == 12]
+    assert len(strong) >= 4
+    with pytest.raises(ValueError, match="no strong-preset record with behaviour.json"):
+        lc.behaviour_figure(probes=tmp_path / "empty", figures_dir=tmp_path)
