@@ -114,8 +114,8 @@ def test_make_help_lists_every_documented_target():
                          timeout=30, check=True).stdout
     documented = re.findall(r"^## .*\n(?:[A-Z_]+ [?:]?=.*\n)*([a-z][a-z-]*):",
                             (ROOT / "Makefile").read_text(), flags=re.M)
-    assert {"help", "env", "test", "reproduce", "figures", "lab", "bench", "lock"} <= set(
-        documented)
+    assert {"help", "env", "test", "reproduce", "figures", "lab", "bench", "device-wheels",
+            "lock"} <= set(documented)
     for target in documented:
         assert re.search(rf"^  make {target} +\S", out, flags=re.M), target
 
