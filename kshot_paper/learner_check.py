@@ -288,6 +288,9 @@ def rung_label(key: tuple) -> str:
         v = "×".join(map(str, v)) if isinstance(v, tuple) else v
         return _SHORT.get(k, k + " {}").format(v).replace("LayerNorm True", "LayerNorm")
 
+    strong = set(strong_key())
+    if strong < set(key):  # the strong preset and something more: named as such
+        return "strong preset, " + ", ".join(word(k, v) for k, v in key if (k, v) not in strong)
     return ", ".join(word(k, v) for k, v in key)
 
 

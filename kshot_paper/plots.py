@@ -184,7 +184,7 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
                 name = f"direction {'+' if sign > 0 else '−'}"
             for k in range(v.shape[1] - 1):
                 ax.plot(v[i, k], color=TRIAL_COLOURS[k], lw=1.0, label=f"trial {k + 1}")
-            ax.plot(v[i, -1], color="k", lw=1.6, label="test (θ′)")
+            ax.plot(v[i, -1], color="k", lw=1.6, label="test episode (θ′; the references: θ)")
             ax.set_title(f"{label}: {name}", fontsize=9)
             if c == 0:
                 ax.set_ylabel("x-velocity (m/s)")
