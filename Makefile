@@ -42,7 +42,7 @@ torch-source:
 	     echo "  pip config set global.extra-index-url <that index>, or export PIP_EXTRA_INDEX_URL, then run make again."; \
 	     exit 1; }
 
-## Run the test suite: what CI runs (.ci/run), about 7 min.
+## Run the test suite: what CI runs (.ci/run), about 8 min.
 test: $(STAMP)
 	$(PY) -m pytest
 
