@@ -33,27 +33,31 @@ DT = 0.05  # seconds per env step on both robots (frame skip × timestep)
 ARTIFACT = "behaviour.json"
 
 
+def check_benchmark(benchmark: str) -> None:
+    """ValueError naming the benchmarks with measures, for any other."""
+    if benchmark not in BENCHMARKS:
+        raise ValueError(f"benchmark={benchmark!r} has no behaviour measures; they are for "
+                         "cheetah_dir, cheetah_vel and ant_dir")
+
+
 def episode_measures(benchmark: str, obs: np.ndarray) -> dict[str, np.ndarray]:
     """Per-step measures of one episode from its observations (``[steps + 1, dim]``: the
     reset observation first, each step's next observation after it)."""
+    check_benchmark(benchmark)
     obs = np.asarray(obs, np.float64)
-    if benchmark in BENCHMARKS[:2]:
-        return {"x_velocity": np.diff(obs[:, -3]) / DT}
     if benchmark == "ant_dir":
         after = obs[1:]
         w, x, y, z = after[:, 1], after[:, 2], after[:, 3], after[:, 4]
         return {"x_velocity": after[:, 13], "torso_height": after[:, 0],
                 "heading": np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))}
-    raise ValueError(f"benchmark={benchmark!r} has no behaviour measures; they are for "
-                     "cheetah_dir, cheetah_vel and ant_dir")
+    return {"x_velocity": np.diff(obs[:, -3]) / DT}  # the cheetahs
 
 
 def evaluation_measures(benchmark: str, trajectories: list[dict], horizon: int) -> dict:
     """One evaluation's measures: ``tasks`` (as evaluated) and, per measure, an array
     ``[task, episode, step]`` (episodes: the K trials, then the test episode; NaN after an
     episode that ended early), encoded by :func:`encode`."""
-    if benchmark not in BENCHMARKS:
-        episode_measures(benchmark, np.zeros((2, 1)))  # the error that names the benchmarks
+    check_benchmark(benchmark)
     names = ANT_MEASURES if benchmark == "ant_dir" else CHEETAH_MEASURES
     episodes = [[*t["trials"], t["test"]] for t in trajectories]
     out = {name: np.full((len(episodes), len(episodes[0]), horizon), np.nan, np.float32)
@@ -137,8 +141,7 @@ def reevaluate(run_dir, record_dir=None, n_eval_tasks: int | None = None) -> tup
     extra = {} if n_eval_tasks is None else {"n_eval_tasks": int(n_eval_tasks)}
     trainer = load_trainer(run_dir, config, **extra)
     cfg = trainer.cfg
-    if cfg["benchmark"] not in BENCHMARKS:
-        episode_measures(cfg["benchmark"], np.zeros((2, 1)))  # the error naming the benchmarks
+    check_benchmark(cfg["benchmark"])  # before the evaluation runs
     metrics, trajectories = trainer.evaluate()
     out = evaluation_measures(cfg["benchmark"], trajectories, cfg["horizon"])
     out["reevaluated"] = {"code": code_version(),

@@ -43,9 +43,8 @@ def load_trainer(run_dir: str | Path, n_eval_tasks: int | None = None):
     ``n_eval_tasks`` replaces the run's number of evaluation tasks (it changes no network)."""
     from kshot_paper.checkpoint import load_trainer as load
 
-    if n_eval_tasks is not None and int(n_eval_tasks) < 1:
-        raise ValueError(f"n_eval_tasks must be ≥ 1, got {n_eval_tasks}")
-    trainer = load(run_dir, **({} if n_eval_tasks is None else {"n_eval_tasks": int(n_eval_tasks)}))
+    # a bad n_eval_tasks is refused, naming it, by the trainer's config rules
+    trainer = load(run_dir, **({} if n_eval_tasks is None else {"n_eval_tasks": n_eval_tasks}))
     if trainer.cfg["adaptation"] == "none":
         raise ValueError(f"{run_dir}: its run trained with adaptation 'none', which has no step "
                          "size; sweep a run of eq. (17) or eq. (12)")
@@ -63,7 +62,7 @@ def sweep(trainer, betas=DEFAULT_BETAS, rounds: int = 2) -> dict:
     cfg = trainer.cfg
     trained = cfg["inner_lr"]
     n = cfg["n_eval_tasks"]
-    tasks = [trainer.test_tasks[i % len(trainer.test_tasks)] for i in range(n)]
+    tasks = trainer.evaluation_tasks()
     out = []
     try:
         for _ in range(int(rounds)):

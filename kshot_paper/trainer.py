@@ -651,12 +651,17 @@ class KShotTrainer:
         self.iteration += 1
         return metrics
 
+    def evaluation_tasks(self) -> list[dict]:
+        """The ``n_eval_tasks`` tasks of an evaluation: the meta-test tasks, cycled."""
+        n = self.cfg["n_eval_tasks"]
+        return [self.test_tasks[i % len(self.test_tasks)] for i in range(n)]
+
     def evaluate(self) -> tuple[dict[str, float], list[dict]]:
         """Meta-test: K trials, adapt, test with θ' and with the unadapted θ from the same state."""
         cfg = self.cfg
         n = cfg["n_eval_tasks"]
         self.stage = f"the evaluation after iteration {self.iteration}"
-        tasks = [self.test_tasks[i % len(self.test_tasks)] for i in range(n)]
+        tasks = self.evaluation_tasks()
         trial, carry = self.sample_trials(self.eval_envs, tasks)
         params = self.adapt(trial, create_graph=False)
         seeds = self._seeds(1, n)
