@@ -151,7 +151,11 @@ def reevaluate(run_dir, record_dir=None, n_eval_tasks: int | None = None) -> tup
 
 def add_to_record(record_dir, steps: str, evaluation: dict) -> Path:
     """Write ``evaluation`` into the record's ``behaviour.json`` under ``steps``; an evaluation
-    the run itself kept there is never replaced (ValueError)."""
+    the run itself kept there is never replaced (ValueError). The record's checksums are
+    checked before and written anew after."""
+    from kshot_paper.records import reseal, verify_checksums
+
+    verify_checksums(record_dir)  # never build on a corrupt record
     path = Path(record_dir) / ARTIFACT
     kept = json.loads(path.read_text()) if path.exists() else {}
     if steps in kept and "reevaluated" not in kept[steps]:
@@ -160,6 +164,7 @@ def add_to_record(record_dir, steps: str, evaluation: dict) -> Path:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(kept))
     tmp.replace(path)
+    reseal(record_dir, ARTIFACT)
     return path
 
 

@@ -8,6 +8,7 @@ sacred's ``_sources`` copies or a checkpoint; :func:`publish` copies a run witho
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -147,17 +148,87 @@ def _check_shapes(run_dir: Path, config, run, info, metrics) -> None:
                                        f"{type(source['final_eval']).__name__}, not an object")
 
 
+#: a published record's checksums, in ``sha256sum`` format (``sha256sum -c SHA256SUMS`` in
+#: the folder checks it by hand); written last by :func:`publish` and :func:`reseal`.
+CHECKSUMS = "SHA256SUMS"
+
+
+class CorruptRecordError(MalformedRecordError):
+    """A published record's file does not match the checksum written with it (overwritten,
+    cut short, missing, or added without a new checksum)."""
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _checksum_text(run_dir: Path) -> bytes:
+    names = [n for n in RECORD_FILES if (run_dir / n).is_file()]
+    return "".join(f"{_digest(run_dir / n)}  {n}\n" for n in names).encode()
+
+
+def verify_checksums(run_dir: str | Path, changed: tuple[str, ...] = ()) -> None:
+    """Refuse by name a record whose files do not match its :data:`CHECKSUMS`
+    (:class:`CorruptRecordError`); the files named in ``changed`` are not checked. A record
+    without checksums (the runs folder's sacred copy, a record published before them) is
+    taken as it is."""
+    run_dir = Path(run_dir)
+    sums = run_dir / CHECKSUMS
+    if not sums.exists():
+        return
+    try:
+        listed = {}
+        for line in sums.read_text().splitlines():
+            digest, name = line.split("  ", 1)
+            if len(digest) != 64 or name not in RECORD_FILES:
+                raise ValueError(line)
+            listed[name] = digest
+    except (ValueError, UnicodeDecodeError) as err:
+        raise CorruptRecordError(f"{sums} is corrupt (not a list of sha256 sums of record "
+                                 f"files: {str(err)[:60]!r})") from err
+    for name in RECORD_FILES:
+        path = run_dir / name
+        if name in changed:
+            continue
+        if name in listed and not path.is_file():
+            raise CorruptRecordError(f"{path} is missing: {CHECKSUMS} lists it")
+        if name not in listed and path.exists():
+            raise CorruptRecordError(f"{path} is not covered by {CHECKSUMS} (added after "
+                                     "the record was published, without a new checksum)")
+        if name in listed and _digest(path) != listed[name]:
+            raise CorruptRecordError(f"{path} is corrupt: its bytes do not match its "
+                                     f"checksum in {sums} (one of the two was changed)")
+
+
+def reseal(record_dir: str | Path, changed: str) -> Path | None:
+    """Write a published record's :data:`CHECKSUMS` anew after a tool rewrote its file
+    ``changed`` on purpose (:func:`kshot_paper.behaviour.add_to_record`). Every other file is
+    checked first, so corruption is never sealed in; a record without checksums stays
+    without (None)."""
+    record_dir = Path(record_dir)
+    if not (record_dir / CHECKSUMS).exists():
+        return None
+    verify_checksums(record_dir, changed=(changed,))
+    sums = record_dir / CHECKSUMS
+    tmp = sums.with_name(f".{CHECKSUMS}.tmp")
+    _write_synced(tmp, _checksum_text(record_dir))
+    tmp.replace(sums)
+    return sums
+
+
 def load_record(run_dir: str | Path, strict: bool = True) -> Record:
     """Load one run directory; raises FileNotFoundError naming the missing file.
 
     A truncated ``run.json``, ``info.json``, ``metrics.json`` or trajectories file raises
     ValueError naming it; with ``strict=False`` the run is returned instead with status
     :data:`BROKEN` and whatever could be read (an unreadable ``config.json`` always raises:
-    without it the run cannot be matched to anything)."""
+    without it the run cannot be matched to anything). A published record whose bytes do not
+    match its :data:`CHECKSUMS` raises :class:`CorruptRecordError` naming the file."""
     run_dir = Path(run_dir)
     for name in ("config.json", "run.json"):
         if not (run_dir / name).exists():
             raise FileNotFoundError(f"{run_dir} is not a sacred run record: no {name}")
+    verify_checksums(run_dir)
     config = _read_json(run_dir / "config.json", strict=True)
     run = _read_json(run_dir / "run.json", strict)
     # FileStorageObserver keeps run.info apart from run.json
@@ -197,7 +268,9 @@ def publish(run_dir: str | Path, dest: str | Path, trajectories: bool = True) ->
     ``trajectories=False`` also leaves out ``eval_trajectories.json`` (no MuJoCo figure or table
     reads it).
 
-    The copy is written into a hidden sibling folder and renamed to ``dest`` in one step, so a
+    The copy's :data:`CHECKSUMS` are written last, after every file is flushed, and checked
+    whenever the record is read. It is written into a hidden sibling folder and renamed to
+    ``dest`` in one step, so a
     full disk or a kill midway leaves no record at ``dest`` (the hidden folder a killed copy
     leaves is removed by the next publish, and :func:`load_records` never reads one). Refuses
     a ``dest`` that holds a complete record; an incomplete one (cut by a publish of older code)
@@ -228,6 +301,7 @@ def publish(run_dir: str | Path, dest: str | Path, trajectories: bool = True) ->
             else:
                 shutil.copy2(src / name, tmp / name)
                 _write_synced(tmp / name, None)
+        _write_synced(tmp / CHECKSUMS, _checksum_text(tmp))  # last: it seals what is there
         tmp.chmod(0o755)  # mkdtemp's 0o700 would follow the folder into the repository
         if dest.exists():
             dest.rmdir()  # empty: checked above

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from kshot_paper import experiments
+from kshot_paper import experiments, records
 from kshot_paper.checkpoint import CHECKPOINT_NAME
 from kshot_paper.records import Record, load_records
 
@@ -29,7 +29,8 @@ def test_published_records_drop_checkpoints_trajectories_and_machine_paths(grid)
     for name in ("kshot_seed1", "random_seed1"):
         pub = root / "pub" / name
         assert sorted(p.name for p in pub.iterdir()) == [  # MuJoCo keeps the measures
-            "behaviour.json", "config.json", "cout.txt", "info.json", "metrics.json", "run.json"]
+            "SHA256SUMS", "behaviour.json", "config.json", "cout.txt", "info.json",
+            "metrics.json", "run.json"]
         text = "".join((pub / f).read_text() for f in ("config.json", "run.json", "info.json"))
         assert str(root) not in text
         info = json.loads((pub / "info.json").read_text())
@@ -149,6 +150,7 @@ def test_a_record_of_another_config_is_refused_before_anything_runs(grid, tmp_pa
     config = json.loads((pub / "kshot_seed1" / "config.json").read_text())
     config["inner_lr"] = expected["inner_lr"] / 10  # as if trained under an older preset
     (pub / "kshot_seed1" / "config.json").write_text(json.dumps(config))
+    records.reseal(pub / "kshot_seed1", "config.json")
     assert experiments.existing(spec, pub) is not None  # the method and seed still match
     assert experiments.existing(spec, pub, expected) is None
     old, new = config["inner_lr"], expected["inner_lr"]

@@ -79,3 +79,13 @@ def test_every_named_commit_is_on_main_or_is_listed():
                 "on main, so drop it from NOT_ON_MAIN" if on_main else "not on main"))
     assert not wrong, "\n".join(wrong)
     assert NOT_ON_MAIN <= {_name(p) for p in _records()}  # no stale entry
+
+
+def test_every_committed_record_with_checksums_matches_them():
+    """A sealed record that no longer matches its ``SHA256SUMS`` would be skipped by every
+    table (with a warning) and silently drop out of a figure: here it fails by name."""
+    from kshot_paper.records import CHECKSUMS, verify_checksums
+
+    sealed = [d for d in _records() if (d / CHECKSUMS).exists()]
+    for run_dir in sealed:
+        verify_checksums(run_dir)

@@ -20,7 +20,7 @@ def test_published_record_has_no_sources_or_checkpoint_and_reads_the_same(record
     assert (root / "_sources").is_dir() and (src.path / "checkpoint.pt").exists()
     dest = records.publish(src.path, tmp_path / "pub" / "1")
     assert sorted(p.name for p in dest.iterdir()) == sorted(
-        n for n in records.RECORD_FILES if (src.path / n).exists())
+        [records.CHECKSUMS] + [n for n in records.RECORD_FILES if (src.path / n).exists()])
     (pub,) = records.load_records(tmp_path / "pub")
     assert pub.config == src.config and pub.info == src.info and pub.status == src.status
     pd.testing.assert_frame_equal(pub.metrics, src.metrics)
@@ -106,6 +106,81 @@ def test_an_incomplete_published_record_is_moved_aside_not_counted_or_lost(recor
     assert sorted(p.name for p in aside.iterdir()) == ["config.json", "info.json", "run.json"]
 
 
+def _flip(path: Path, at: float) -> None:
+    data = bytearray(path.read_bytes())
+    if not data:  # an empty cout.txt: one byte more is its change
+        return path.write_bytes(b"x")
+    i = min(int(at * len(data)), len(data) - 1)
+    data[i] ^= 0x20 if chr(data[i]).isalpha() else 0x01
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("at", [0.0, 0.37, 0.99])
+def test_a_published_record_with_changed_bytes_is_refused_by_name(record_dir, tmp_path, at):
+    """One byte changed in any file of a published record (the checksum file included), at
+    its start, middle or end: ``load_record`` names the file, ``load_records`` skips that
+    record by name and still loads the rest, and a publish over it moves it aside."""
+    root, _ = record_dir
+    (src,) = records.load_records(root)
+    good = records.publish(src.path, tmp_path / "tree" / "good")
+    names = sorted(p.name for p in good.iterdir())
+    assert records.CHECKSUMS in names and len(names) >= 6
+    for name in names:
+        bad = records.publish(src.path, tmp_path / "tree" / "bad")
+        _flip(bad / name, at)
+        with pytest.raises(records.CorruptRecordError, match=str(bad / name)):
+            records.load_record(bad)
+        with pytest.warns(records.SkippedRecordWarning, match=f"skipped {bad}"):
+            assert [r.path for r in records.load_records(tmp_path / "tree")] == [good]
+        records.publish(src.path, bad)  # not complete: moved aside, not counted
+        assert records.load_record(bad).status == "COMPLETED"
+        for moved in [bad] + list((tmp_path / "tree").glob(".bad.unfinished-*")):
+            __import__("shutil").rmtree(moved)
+
+
+def test_a_record_cut_short_missing_a_file_or_given_one_unsealed_is_refused(record_dir,
+                                                                           tmp_path):
+    import json
+    import shutil
+
+    from kshot_paper import behaviour
+
+    root, _ = record_dir
+    (src,) = records.load_records(root)
+    dest = tmp_path / "pub" / "1"
+
+    def fresh():
+        shutil.rmtree(dest, ignore_errors=True)
+        return records.publish(src.path, dest)
+
+    metrics = fresh() / "metrics.json"
+    metrics.write_bytes(metrics.read_bytes()[:-1])  # still JSON-like enough to be missed
+    with pytest.raises(records.CorruptRecordError, match="metrics.json is corrupt"):
+        records.load_record(dest)
+    (fresh() / "info.json").unlink()
+    with pytest.raises(records.CorruptRecordError, match="info.json is missing"):
+        records.load_record(dest)
+    (fresh() / "behaviour.json").write_text("{}")
+    with pytest.raises(records.CorruptRecordError, match="behaviour.json is not covered"):
+        records.load_record(dest)
+    (fresh() / records.CHECKSUMS).write_text("not a checksum\n")
+    with pytest.raises(records.CorruptRecordError, match=records.CHECKSUMS):
+        records.load_record(dest)
+    # a tool that adds a file on purpose seals it in, after checking the rest
+    behaviour.add_to_record(fresh(), "100", {"reevaluated": True, "tasks": []})
+    assert json.loads((dest / "behaviour.json").read_text())["100"]["reevaluated"]
+    assert records.load_record(dest).status == "COMPLETED"
+    _flip(dest / "config.json", 0.5)
+    with pytest.raises(records.CorruptRecordError, match="config.json is corrupt"):
+        behaviour.add_to_record(dest, "200", {"reevaluated": True, "tasks": []})
+    # what publish writes is sha256sum's own format
+    if shutil.which("sha256sum"):
+        import subprocess
+        out = subprocess.run(["sha256sum", "--check", "--quiet", records.CHECKSUMS],
+                             cwd=fresh(), capture_output=True, text=True)
+        assert out.returncode == 0, out.stdout + out.stderr
+
+
 @pytest.mark.parametrize("fault", ["config is a list", "unequal steps and values",
                                    "final_eval is a list", "run.json is a folder",
                                    "config.json cut short"])
@@ -117,6 +192,8 @@ def test_one_malformed_record_is_skipped_by_name_and_the_rest_still_load(record_
     root, _ = record_dir
     (src,) = records.load_records(root)
     good, bad = (records.publish(src.path, tmp_path / "tree" / n) for n in ("good", "bad"))
+    # a record without checksums (published before them): its content's own checks name it
+    (bad / records.CHECKSUMS).unlink()
     if fault == "config is a list":
         (bad / "config.json").write_text("[]")
     elif fault == "unequal steps and values":
@@ -150,6 +227,7 @@ def test_a_running_record_without_a_heartbeat_is_listed_as_dead(record_dir, tmp_
     root, _ = record_dir
     (src,) = records.load_records(root)
     dest = records.publish(src.path, tmp_path / "runs" / "1")
+    (dest / records.CHECKSUMS).unlink()  # a run folder, as sacred keeps rewriting it
     run = json.loads((dest / "run.json").read_text())
     now = datetime.now(UTC)
     for age, shown in ((timedelta(seconds=30), "RUNNING"),
