@@ -124,9 +124,11 @@ for _mj in ("cheetah_dir", "cheetah_vel", "ant_dir"):
         # long's budget and sizes on a learner that keeps pace with PEARL (docs/learner.md):
         # each critic step on 256 independent transitions, one per env step on HalfCheetah
         # (Ant's shorter iterations get more per env step), one θ step per 12 critic steps, and
-        # one LSTM encoding of the drawn sequences shared by 12 critic steps
+        # one LSTM encoding of the drawn sequences shared by 12 critic steps; and eq. (17)'s
+        # step at β = 0.01, where a θ trained on this schedule gains (long's 0.03 costs it
+        # over 100 by 200 k env steps: docs/learner.md)
         "strong": {**_LONG, "batch_transitions": 256, "critic_updates": 1200,
-                   "replay_meta_updates": 100, "encoder_every": 12},
+                   "replay_meta_updates": 100, "encoder_every": 12, "inner_lr": 0.01},
     }
 
 # What every preset adds to Algorithm 1 as printed, on every benchmark (measured effects in the

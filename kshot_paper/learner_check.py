@@ -32,6 +32,7 @@ from sacred import Experiment
 from sacred.observers import FileStorageObserver
 
 from kshot_paper.envs.tasks import make_env, meta_split
+from kshot_paper.rules import ADAPTATIONS
 
 PROBES = Path("records") / "probes" / "learner"
 ALGOS = ("sac", "crossq")
@@ -238,6 +239,8 @@ _SHORT = {"batch_transitions": "{} independent transitions",
           "policy_lr": "θ lr {}", "critic_lr": "critic lr {}", "encoder_lr": "φ lr {}",
           "encoder_every": "encode every {} steps", "batch_sequences": "{} sequences",
           "inner_lr": "step size β = {}"}
+#: the config keys of adaptation step sizes (eq. 5's β, eq. (12)'s own)
+_STEP_SIZES = {"inner_lr", *(a.step_size_key for a in ADAPTATIONS.values() if a.step_size_key)}
 
 
 def pearl_mean(benchmark: str, budget: float, path: Path = PEARL_LOGS) -> tuple[float, int]:
@@ -255,26 +258,37 @@ def pearl_mean(benchmark: str, budget: float, path: Path = PEARL_LOGS) -> tuple[
 
 
 def rung_key(rec, base: dict) -> tuple:
-    """What a learner run changes from ``base`` (the long preset's oracle), as sorted
-    ``(key, value)`` pairs; a reference run is ``(("reference", algo),)``."""
+    """What a learner run changes from ``base`` (the long preset's config of its method), as
+    sorted ``(key, value)`` pairs, step sizes only for a run that takes an adaptation step; a
+    reference run is ``(("reference", algo),)``."""
     cfg = rec.config
     if "algo" in cfg:
         return (("reference", cfg["algo"]),)
+    from kshot_paper.records import takes_a_step
+
+    # a step size is part of what a run learns only where the run takes an adaptation step
+    skip = _NOT_LEARNING | (set() if takes_a_step(cfg) else _STEP_SIZES)
     diff = [(k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(cfg.items())
-            if k not in _NOT_LEARNING and base.get(k) != v]
+            if k not in skip and base.get(k) != v]
     return tuple(diff)
 
 
-def strong_key(benchmark: str = "cheetah_dir") -> tuple:
-    """The rung key of the strong preset: what it changes from the long one."""
+def strong_key(benchmark: str = "cheetah_dir", steps: bool = False) -> tuple:
+    """The rung key of the strong preset: what it changes from the long one (its schedule,
+    and with ``steps``, for a method that takes an adaptation step, its step sizes too)."""
     from kshot_paper.config import PRESETS
 
     long, strong = PRESETS[benchmark]["long"], PRESETS[benchmark]["strong"]
-    return tuple(sorted((k, v) for k, v in strong.items() if long.get(k) != v))
+    return tuple(sorted((k, v) for k, v in strong.items()
+                        if long.get(k) != v and (steps or k not in _STEP_SIZES)))
 
 
-def rung_label(key: tuple) -> str:
-    if key == strong_key():
+def rung_label(key: tuple, steps: bool = False) -> str:
+    """A rung's name; ``steps``: the rung's runs take an adaptation step, so a strong
+    schedule at another step size than the strong preset's is named with its step size."""
+    from kshot_paper.config import PRESETS
+
+    if set(key) == set(strong_key(steps=steps)):
         return ("strong preset (256 independent transitions, 1200 critic steps/it, 100 θ "
                 "steps/it, encode every 12 steps)")
     if key and key[0][0] == "reference":
@@ -288,9 +302,13 @@ def rung_label(key: tuple) -> str:
         v = "×".join(map(str, v)) if isinstance(v, tuple) else v
         return _SHORT.get(k, k + " {}").format(v).replace("LayerNorm True", "LayerNorm")
 
-    strong = set(strong_key())
-    if strong < set(key):  # the strong preset and something more: named as such
-        return "strong preset, " + ", ".join(word(k, v) for k, v in key if (k, v) not in strong)
+    schedule, strong = set(strong_key()), set(strong_key(steps=steps))
+    if schedule <= set(key):  # the strong schedule and something else: named as such
+        extra = [(k, v) for k, v in key if (k, v) not in strong]
+        if steps and not any(k in _STEP_SIZES for k, _ in key) and strong != schedule:
+            # at long's step size, which the key leaves out (it is the base's)
+            extra.append(("inner_lr", PRESETS["cheetah_dir"]["long"]["inner_lr"]))
+        return "strong preset, " + ", ".join(word(k, v) for k, v in extra)
     return ", ".join(word(k, v) for k, v in key)
 
 
@@ -321,7 +339,7 @@ def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("rec
 
     from kshot_paper.budgets import at_steps
     from kshot_paper.config import resolved_config
-    from kshot_paper.records import load_records, unique_configs
+    from kshot_paper.records import load_records, takes_a_step, unique_configs
 
     named = [benchmark, "long"] + ([method] if method in ("oracle", "random") else [])
     base = resolved_config(named, {"adaptation": "none"} if method == "none" else {})
@@ -338,7 +356,7 @@ def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("rec
     for key, rs in groups.items():
         cfg = rs[0].config
         per_step = cfg.get("n_tasks", 1) * (cfg.get("trials", 0) + 1) * cfg.get("horizon", 1)
-        row = {"rung": rung_label(key), "seeds": len(rs)}
+        row = {"rung": rung_label(key, steps=takes_a_step(cfg)), "seeds": len(rs)}
         for b in LADDER_BUDGETS:
             vals = [at_steps(r.metric("test/return").step, r.metric("test/return").value, b)
                     for r in rs]

@@ -80,12 +80,13 @@ def test_a_preset_the_benchmark_lacks_is_refused_naming_its_presets():
 
 @pytest.mark.parametrize("bench", ["cheetah_dir", "cheetah_vel", "ant_dir"])
 def test_the_strong_preset_is_long_with_the_learner_that_keeps_pace(bench):
-    """Same budget, sizes and step sizes as long; only the update schedule differs."""
+    """Same budget and sizes as long; the update schedule differs, and eq. (17)'s step size,
+    which on that schedule gains at 0.01 and loses at long's 0.03 (docs/learner.md)."""
     long, strong = resolved_config([bench, "long"]), resolved_config([bench, "strong"])
     changed = {k: (long[k], strong[k]) for k in long if long[k] != strong[k]}
     assert changed == {"preset": ("long", "strong"), "batch_transitions": (0, 256),
                        "critic_updates": (100, 1200), "replay_meta_updates": (25, 100),
-                       "encoder_every": (1, 12)}
+                       "encoder_every": (1, 12), "inner_lr": (0.03, 0.01)}
     score = [resolve([bench, p], {"adaptation": "score"})["inner_lr"]
              for p in ("long", "strong")]
     assert score[0] == score[1] == PRESETS[bench]["long"]["score_inner_lr"]

@@ -108,7 +108,22 @@ def test_a_rung_is_named_by_what_it_changes_from_the_long_preset(tmp_path):
     given = SimpleNamespace(config={**base, "batch_transitions": 256, "critic_updates": 1200,
                                     "replay_meta_updates": 100, "encoder_every": 12})
     assert rung_key(strong, base) == rung_key(given, base)
-    assert rung_label(rung_key(strong, base)).startswith("strong preset")
+    assert rung_label(rung_key(strong, base)).startswith("strong preset (")
+    # K-shot takes a step: its step size is part of the rung, the strong preset's is 0.01
+    kbase = resolved_config(["cheetah_dir", "long"])
+    at = {b: SimpleNamespace(config={**given.config, "method": "kshot",
+                                     "adaptation": "reparam", "inner_lr": b})
+          for b in (0.01, 0.03)}
+    assert rung_key(at[0.01], kbase) == rung_key(
+        SimpleNamespace(config=resolved_config(["cheetah_dir", "strong"])), kbase)
+    assert rung_label(rung_key(at[0.01], kbase), steps=True).startswith("strong preset (")
+    assert rung_label(rung_key(at[0.03], kbase), steps=True) == \
+        "strong preset, step size β = 0.03"
+    # context only and the oracle take none: their β is not part of what they learn
+    nbase = resolved_config(["cheetah_dir", "long"], {"adaptation": "none"})
+    for beta in (0.01, 0.03):
+        none = SimpleNamespace(config={**at[beta].config, "adaptation": "none"})
+        assert rung_key(none, nbase) == rung_key(given, base)
 
 
 def test_the_docs_command_rewrites_only_the_marked_tables(tmp_path, monkeypatch):
