@@ -12,7 +12,7 @@ per-repeat ratios, so that slow drifts in the load cancel; the ratios between th
 that runs compare across commits):
 
 1. ``sampling/<benchmark>``: environment steps per second of the trial-phase sampler
-   (:func:`~kshot_paper.sampler.run_phase` over N = 20 tasks in lockstep, K trial episodes of
+   (:func:`~kshot_paper.sampler.sample_phase` over N = 20 tasks in lockstep, K trial episodes of
    H steps, the LSTM context and the policy computed for all tasks every step, networks of the
    benchmark's ``quick`` preset), divided by the bare environment's ``env.step`` rate with
    precomputed actions (gymnasium's HalfCheetah-v5 and Ant-v5 for the MuJoCo benchmarks, our own
@@ -74,7 +74,7 @@ from kshot_paper.config import PAPER_TRIALS, PRESETS, resolved_config
 from kshot_paper.envs.tasks import BENCHMARKS, make_env, meta_split
 from kshot_paper.envs.throughput import BASE_ENVS
 from kshot_paper.networks import ContextEncoder, QNetwork, SquashedGaussianPolicy
-from kshot_paper.sampler import EncoderContext, run_phase
+from kshot_paper.sampler import EncoderContext, PhaseSpec, sample_phase
 
 N_TASKS = 20  # tasks per sampler phase and per meta-gradient
 TARGETS = {  # row -> (key, comparison, bound), the targets set for the rows
@@ -184,9 +184,9 @@ def sampling_row(benchmark: str, repeats: int, n_tasks: int = N_TASKS) -> dict:
         source = EncoderContext(encoder)
         context, state = source.initial(n_tasks)
         seeds = np.arange(trials * n_tasks).reshape(trials, n_tasks) + 1000 * (rep + 1)
+        spec = PhaseSpec(trials, horizon, seeds, noise, tasks)
         with Stopwatch() as watch:
-            phase, _, _ = run_phase(envs, policy, source, state, context, trials, horizon,
-                                    seeds, tasks, noise)
+            phase, _, _ = sample_phase(envs, policy, source, state, context, spec)
         return phase.n_steps, watch
 
     run_sampler(-1)  # warm-up (first-call allocations, MuJoCo caches)
@@ -237,9 +237,9 @@ def sampler_breakdown(envs, policy, encoder, trials, horizon, tasks, noise) -> d
     source = TimedEncoderContext(encoder)
     context, state = source.initial(len(envs))
     seeds = np.arange(trials * len(envs)).reshape(trials, len(envs))
+    spec = PhaseSpec(trials, horizon, seeds, noise, tasks)
     with Stopwatch() as total:
-        phase, _, _ = run_phase(timed_envs, act, source, state, context, trials, horizon, seeds,
-                                tasks, noise)
+        phase, _, _ = sample_phase(timed_envs, act, source, state, context, spec)
     steps = trials * horizon
     out = {name: 1e6 * c.wall / steps for name, c in clocks.items()}
     out["other"] = 1e6 * total.wall / steps - sum(out.values())

@@ -165,13 +165,6 @@ def sample_phase(
     return _Lockstep(envs, act, contexts, state, context, spec).run()
 
 
-def run_phase(envs, act, contexts, state, context, episodes, horizon, reset_seeds, tasks, noise,
-              keep_infos=False, clock=None, device=None):
-    """:func:`sample_phase` with the spec's fields given one by one (the benchmark's callers)."""
-    spec = PhaseSpec(episodes, horizon, reset_seeds, noise, tasks, clock, keep_infos, device)
-    return sample_phase(envs, act, contexts, state, context, spec)
-
-
 class _Lockstep:
     """One phase in progress: the envs, the agent, the buffers and the context carried along.
 

@@ -29,7 +29,7 @@ from kshot_paper.networks import (
     _ReLUConstantMask,
     mlp,
 )
-from kshot_paper.sampler import EncoderContext, Phase, PhaseSpec, run_phase, sample_phase
+from kshot_paper.sampler import EncoderContext, Phase, PhaseSpec, sample_phase
 
 ALPHA_TEMP, INNER_LR = 0.3, 0.5
 
@@ -234,14 +234,14 @@ def reference_run_phase(envs, act, contexts, state, context, episodes, horizon, 
 def test_sampler_equals_the_plain_loop_it_replaced(limits, device):
     """sample_phase (time-major buffers written in place) = the first plain loop, field by
     field, with tasks that terminate early (frozen, slots invalid) and all of them terminating;
-    run_phase, its positional form, = sample_phase; also with the networks' device given."""
+    also with the networks' device given."""
     torch.manual_seed(0)
     encoder = ContextEncoder(2, 1, context_dim=4, embed_dim=5)
     policy = SquashedGaussianPolicy(2, 4, 1, [-1.0], [1.0], hidden=(8,))
     episodes, horizon = 2, 6
     seeds = np.arange(episodes * len(limits)).reshape(episodes, len(limits))
     results = []
-    for sampler in ("fast", "positional", "reference"):
+    for sampler in ("fast", "reference"):
         envs = [LineEnv(limit) for limit in limits]
         g = torch.Generator().manual_seed(1)
 
@@ -253,16 +253,11 @@ def test_sampler_equals_the_plain_loop_it_replaced(limits, device):
         if sampler == "fast":
             spec = PhaseSpec(episodes, horizon, seeds, noise, keep_infos=True, device=device)
             out = sample_phase(envs, policy, source, state, context, spec)
-        elif sampler == "positional":
-            out = run_phase(envs, policy, source, state, context, episodes, horizon, seeds,
-                            None, noise, keep_infos=True, device=device)
         else:
             out = reference_run_phase(envs, policy, source, state, context, episodes, horizon,
                                       seeds, noise)
         results.append(out)
-    (fast, f_state, f_ctx), positional, (ref, r_state, r_ctx) = results
-    assert all(torch.equal(getattr(fast, k), getattr(positional[0], k)) for k in ("obs", "act"))
-    assert fast.infos == positional[0].infos and torch.equal(f_ctx, positional[2])
+    (fast, f_state, f_ctx), (ref, r_state, r_ctx) = results
     for name in ("obs", "act", "rew", "next_obs", "eps", "pre_tanh", "context", "valid",
                  "terminated"):
         got, want = getattr(fast, name), getattr(ref, name)
