@@ -293,24 +293,11 @@ def adapt_task(theta: Params, step: AdaptationStep, data: TrialBuffers) -> Param
     return adapt(theta, objective, step.inner_lr, first_order=step.first_order)
 
 
-def adapt_tasks_reference(
-    policy: nn.Module,
-    q_net: nn.Module,
-    obs: torch.Tensor,
-    context: torch.Tensor,
-    actions_noise: torch.Tensor,
-    inner_lr: float,
-    alpha_temp: float,
-    estimator: str = "reparam",
-    first_order: bool = False,
-    mask: torch.Tensor | None = None,
-) -> Params:
+def adapt_tasks_reference(step: AdaptationStep, data: TrialBuffers) -> Params:
     """The plain per-task loop of eq. (17), one :func:`adapt_task` each: the test oracle that
     :func:`adapt_tasks` must agree with (same arguments and return)."""
-    step = AdaptationStep(policy, q_net, inner_lr, alpha_temp, estimator, first_order)
-    data = TrialBuffers(obs, context, actions_noise, mask)
     theta = _check_adaptation(step, data, "adapt_tasks_reference")
-    adapted = [adapt_task(theta, step, data[i]) for i in range(obs.shape[0])]
+    adapted = [adapt_task(theta, step, data[i]) for i in range(data.obs.shape[0])]
     return {name: torch.stack([a[name] for a in adapted]) for name in theta}
 
 
@@ -319,18 +306,7 @@ def adapt_tasks_reference(
 ROWS_PER_PASS = 2048
 
 
-def adapt_tasks(
-    policy: nn.Module,
-    q_net: nn.Module,
-    obs: torch.Tensor,
-    context: torch.Tensor,
-    actions_noise: torch.Tensor,
-    inner_lr: float,
-    alpha_temp: float,
-    estimator: str = "reparam",
-    first_order: bool = False,
-    mask: torch.Tensor | None = None,
-) -> Params:
+def adapt_tasks(step: AdaptationStep, data: TrialBuffers) -> Params:
     """Eq. (17): θ'_i = U(θ, D_i) for the N tasks of a meta-batch (``estimator="score"``: eq.
     (12)'s step instead).
 
@@ -347,27 +323,23 @@ def adapt_tasks(
     a cheetah meta-batch measured slower than the loop on a CPU with 2 MB of L2 per core).
 
     Args:
-        policy: the meta-policy; θ = ``dict(policy.named_parameters())``.
-        q_net: Q_ψ(s, a|c) (no gradient reaches ψ).
-        obs: trial states, ``[N, M, obs_dim]`` (M = K·H).
-        context: their contexts, ``[N, M, context_dim]`` (no gradient reaches the encoder).
-        actions_noise: the stored ε, ``[N, M, act_dim]``, for "reparam"; the stored pre-tanh
-            actions for "score".
-        inner_lr: step size (the paper's α in (5)/(17)).
-        alpha_temp: entropy temperature α.
-        estimator: "reparam" (eq. (17), the paper's choice) or "score" (eq. (12)).
-        first_order: detach the step (see :func:`adapt`).
-        mask: optional ``[N, M]`` of valid trial states.
+        step: how the step is taken (:class:`AdaptationStep`): the meta-policy ``policy``
+            (θ = ``dict(policy.named_parameters())``), Q_ψ(s, a|c) ``q_net`` (no gradient
+            reaches ψ), the step size ``inner_lr`` (the paper's α in (5)/(17)), the entropy
+            temperature ``alpha_temp``, the ``estimator`` ("reparam": eq. (17), the paper's
+            choice; "score": eq. (12)) and ``first_order`` (detach the step, see :func:`adapt`).
+        data: the trial buffers (:class:`TrialBuffers`): states ``obs`` ``[N, M, obs_dim]``
+            (M = K·H), their contexts ``[N, M, context_dim]`` (no gradient reaches the
+            encoder), ``noise``: the stored ε ``[N, M, act_dim]`` for "reparam", the stored
+            pre-tanh actions for "score", and an optional ``[N, M]`` mask of valid trial states.
 
     Returns:
         Stacked θ': ``{name: tensor [N, *param.shape]}``; with ``inner_lr = 0`` each slice is θ.
     """
-    step = AdaptationStep(policy, q_net, inner_lr, alpha_temp, estimator, first_order)
-    data = TrialBuffers(obs, context, actions_noise, mask)
     theta = _check_adaptation(step, data, "adapt_tasks")
-    group = max(1, ROWS_PER_PASS // max(1, obs.shape[1]))
+    group = max(1, ROWS_PER_PASS // max(1, data.obs.shape[1]))
     parts = [adapt_task_group(theta, step, data[start:start + group])
-             for start in range(0, obs.shape[0], group)]
+             for start in range(0, data.obs.shape[0], group)]
     if len(parts) == 1:
         return parts[0]
     return {k: torch.cat([part[k] for part in parts]) for k in theta}

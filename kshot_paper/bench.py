@@ -274,7 +274,8 @@ def meta_gradient_row(repeats: int, n_tasks: int = N_TASKS) -> dict:
         def run():
             policy.zero_grad(set_to_none=True)
             obs, ctx, eps, mask = trial
-            params = adapt_fn(policy, q_net, obs, ctx, eps, inner_lr, alpha_temp, mask=mask)
+            params = adapt_fn(adaptation.AdaptationStep(policy, q_net, inner_lr, alpha_temp),
+                              adaptation.TrialBuffers(obs, ctx, eps, mask))
             j = adaptation.critic_meta_objective(params, policy, q_net, *test[:3], alpha_temp,
                                                  mask=test[3])
             (-j).backward()

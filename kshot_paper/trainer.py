@@ -294,9 +294,9 @@ class KShotTrainer:
         noise = getattr(trial, adapt_eqs.ESTIMATORS[estimator].noise)  # ε or the pre-tanh action
         first_order = self.cfg["first_order"] if create_graph is None else not create_graph
         adapted = adapt_eqs.adapt_tasks(
-            self.policy, self.q_net, trial.obs, trial.context, noise,
-            inner_lr=self.cfg["inner_lr"], alpha_temp=self.alpha,
-            estimator=estimator, first_order=first_order, mask=trial.valid)
+            adapt_eqs.AdaptationStep(self.policy, self.q_net, self.cfg["inner_lr"], self.alpha,
+                                     estimator, first_order),
+            adapt_eqs.TrialBuffers(trial.obs, trial.context, noise, trial.valid))
         eq = adapt_eqs.ESTIMATORS[estimator].equation
         check_finite(self._at(f"the adaptation step θ' (eq. {eq})"),
                      **{f"θ'[{k}]": v.detach() for k, v in adapted.items()})
@@ -587,9 +587,9 @@ class KShotTrainer:
             if adapt_eqs.ESTIMATORS[adaptation].noise == "pre_tanh":  # gets them from it
                 noise = self.policy(obs[:, trial], ctx[:, trial], noise)[2].detach()
             params = adapt_eqs.adapt_tasks(
-                self.policy, self.q_net, obs[:, trial], ctx[:, trial], noise,
-                inner_lr=inner_lr, alpha_temp=self.alpha, estimator=adaptation,
-                first_order=first_order, mask=trial_mask)
+                adapt_eqs.AdaptationStep(self.policy, self.q_net, inner_lr, self.alpha,
+                                         adaptation, first_order),
+                adapt_eqs.TrialBuffers(obs[:, trial], ctx[:, trial], noise, trial_mask))
         j_meta = adapt_eqs.critic_meta_objective(params, self.policy, self.q_net, obs[:, test],
                                                  ctx[:, test], eps[:, test], self.alpha,
                                                  mask=test_mask)

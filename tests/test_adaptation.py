@@ -12,6 +12,8 @@ from helpers import DT, make_data, make_nets
 from torch.func import functional_call
 
 from kshot_paper.adaptation import (
+    AdaptationStep,
+    TrialBuffers,
     adapt,
     adapt_tasks,
     adapt_tasks_reference,
@@ -67,7 +69,8 @@ def test_inner_lr_zero_returns_theta(estimator):
     policy, q_net = make_nets()
     obs, ctx, eps, pre_tanh = make_data(policy, 3, 4)
     noise = eps if estimator == "reparam" else pre_tanh
-    adapted = adapt_tasks(policy, q_net, obs, ctx, noise, 0.0, ALPHA_TEMP, estimator=estimator)
+    adapted = adapt_tasks(AdaptationStep(policy, q_net, 0.0, ALPHA_TEMP, estimator),
+                          TrialBuffers(obs, ctx, noise))
     for name, p in policy.named_parameters():
         assert adapted[name].shape == (3, *p.shape)
         for i in range(3):
@@ -218,8 +221,8 @@ def test_critic_and_encoder_get_no_gradient_from_meta_objectives(estimator, oute
     ctx = encoder.sequence(obs, act, rew, nxt)  # with grad: the step must cut it
     trial_ctx, test_ctx = ctx[:, :-1], ctx[:, 1:]
     noise = eps if estimator == "reparam" else pre_tanh
-    adapted = adapt_tasks(policy, q_net, obs, trial_ctx, noise, INNER_LR, ALPHA_TEMP,
-                          estimator=estimator)
+    adapted = adapt_tasks(AdaptationStep(policy, q_net, INNER_LR, ALPHA_TEMP, estimator),
+                          TrialBuffers(obs, trial_ctx, noise))
     if outer_estimator == "critic":
         objective = critic_meta_objective(adapted, policy, q_net, obs, test_ctx, eps, ALPHA_TEMP)
     else:
@@ -242,8 +245,8 @@ def test_adapt_tasks_equals_separate_adapt_calls(estimator):
     noise = eps if estimator == "reparam" else pre_tanh
     inner = reparam_adaptation_objective if estimator == "reparam" else score_adaptation_objective
     mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [1, 1, 1, 0]], dtype=torch.bool)
-    adapted = adapt_tasks(policy, q_net, obs, ctx, noise, INNER_LR, ALPHA_TEMP,
-                          estimator=estimator, mask=mask)
+    step = AdaptationStep(policy, q_net, INNER_LR, ALPHA_TEMP, estimator)
+    adapted = adapt_tasks(step, TrialBuffers(obs, ctx, noise, mask))
     for i in range(3):
         valid = mask[i]
 
@@ -263,8 +266,7 @@ def test_adapt_tasks_equals_separate_adapt_calls(estimator):
             # adapt_tasks takes all steps in one batched pass: equal up to summation order.
             torch.testing.assert_close(adapted[name][i], separate[name], rtol=1e-12, atol=1e-15)
             torch.testing.assert_close(adapted[name][i], by_hand[name], rtol=1e-10, atol=1e-12)
-    reference = adapt_tasks_reference(policy, q_net, obs, ctx, noise, INNER_LR, ALPHA_TEMP,
-                                      estimator=estimator, mask=mask)
+    reference = adapt_tasks_reference(step, TrialBuffers(obs, ctx, noise, mask))
     for name in reference:
         torch.testing.assert_close(adapted[name], reference[name], rtol=1e-12, atol=1e-15)
 
@@ -274,7 +276,8 @@ def test_batched_policy_equals_per_task_functional_call():
     policy, q_net = make_nets()
     obs, ctx, eps, _ = make_data(policy, 3, 4)
     adapted = {k: v.detach() for k, v in
-               adapt_tasks(policy, q_net, obs, ctx, eps, INNER_LR, ALPHA_TEMP).items()}
+               adapt_tasks(AdaptationStep(policy, q_net, INNER_LR, ALPHA_TEMP),
+                           TrialBuffers(obs, ctx, eps)).items()}
     t_obs, t_ctx, t_eps, _ = make_data(policy, 3, 6, seed=5)
     action, log_prob, pre_tanh = batched_policy(policy, adapted, t_obs, t_ctx, t_eps)
     assert action.shape == (3, 6, 2) and log_prob.shape == (3, 6) and pre_tanh.shape == (3, 6, 2)
@@ -297,7 +300,8 @@ def test_critic_meta_objective_is_mean_over_tasks_of_per_task_soft_values():
     """Eq. (5)/(17): J^{K-shot} ≈ (1/N) Σ_i mean over valid t of Q − α log π under θ'_i."""
     policy, q_net = make_nets()
     obs, ctx, eps, _ = make_data(policy, 3, 4)
-    adapted = adapt_tasks(policy, q_net, obs, ctx, eps, INNER_LR, ALPHA_TEMP)
+    adapted = adapt_tasks(AdaptationStep(policy, q_net, INNER_LR, ALPHA_TEMP),
+                          TrialBuffers(obs, ctx, eps))
     t_obs, t_ctx, t_eps, _ = make_data(policy, 3, 5, seed=5)
     mask = torch.tensor([[1, 1, 1, 1, 1], [1, 0, 0, 0, 0], [1, 1, 1, 0, 0]], dtype=torch.bool)
     got = critic_meta_objective(adapted, policy, q_net, t_obs, t_ctx, t_eps, ALPHA_TEMP, mask)
@@ -353,7 +357,7 @@ def test_adapt_rejects_non_finite_inner_lr():
     obs, ctx, eps, _ = make_data(policy, 1, 3)
     for bad in (float("nan"), float("inf"), torch.tensor(float("-inf"))):
         with pytest.raises(ValueError, match="inner_lr"):
-            adapt_tasks(policy, q_net, obs, ctx, eps, bad, ALPHA_TEMP)
+            adapt_tasks(AdaptationStep(policy, q_net, bad, ALPHA_TEMP), TrialBuffers(obs, ctx, eps))
 
 
 def test_adapt_rejects_objective_that_ignores_the_params():

@@ -15,6 +15,8 @@ from torch.func import functional_call, vmap
 
 from kshot_paper import adaptation
 from kshot_paper.adaptation import (
+    AdaptationStep,
+    TrialBuffers,
     adapt_tasks,
     adapt_tasks_reference,
     batched_policy,
@@ -60,8 +62,8 @@ def test_batched_adaptation_gives_the_reference_values_and_meta_gradients(
 
     def meta_gradient(adapt_fn):
         policy.zero_grad(set_to_none=True)
-        params = adapt_fn(policy, q_net, obs, ctx, noise, INNER_LR, ALPHA_TEMP,
-                          estimator=estimator, mask=mask)
+        params = adapt_fn(AdaptationStep(policy, q_net, INNER_LR, ALPHA_TEMP, estimator),
+                          TrialBuffers(obs, ctx, noise, mask))
         if outer == "critic":
             j = critic_meta_objective(params, policy, q_net, t_obs, t_ctx, t_eps, ALPHA_TEMP)
         else:
@@ -87,10 +89,11 @@ def test_batched_first_order_step_has_the_identity_jacobian():
     policy, q_net = make_nets(hidden=(6, 5))
     obs, ctx, eps, _ = make_data(policy, 3, 6)
     t_obs, t_ctx, t_eps, _ = make_data(policy, 3, 4, seed=2)
-    full = adapt_tasks(policy, q_net, obs, ctx, eps, INNER_LR, ALPHA_TEMP)
-    first = adapt_tasks(policy, q_net, obs, ctx, eps, INNER_LR, ALPHA_TEMP, first_order=True)
-    ref = adapt_tasks_reference(policy, q_net, obs, ctx, eps, INNER_LR, ALPHA_TEMP,
-                                first_order=True)
+    data = TrialBuffers(obs, ctx, eps)
+    full = adapt_tasks(AdaptationStep(policy, q_net, INNER_LR, ALPHA_TEMP), data)
+    first_order = AdaptationStep(policy, q_net, INNER_LR, ALPHA_TEMP, first_order=True)
+    first = adapt_tasks(first_order, data)
+    ref = adapt_tasks_reference(first_order, data)
     grads = torch.autograd.grad(
         critic_meta_objective(first, policy, q_net, t_obs, t_ctx, t_eps, ALPHA_TEMP),
         list(policy.parameters()))
