@@ -436,7 +436,7 @@ def sac_reference_row(repeats: int, updates: int = 20, obs_dim: int = 20, act_di
     α, Adam as the trainer's; 2×256 MLPs, batch 256 of HalfCheetah's sizes): the unit the critic
     step and an iteration are measured in."""
     from kshot_paper.networks import TwinQNetwork, soft_update
-    from kshot_paper.trainer import adam
+    from kshot_paper.trainer_state import adam
 
     torch.manual_seed(0)
     policy = SquashedGaussianPolicy(obs_dim, 0, act_dim, [-1.0] * act_dim, [1.0] * act_dim,

@@ -389,7 +389,7 @@ def test_lstm_turns_cudnn_off_exactly_when_a_gradient_will_be_differentiated_aga
 def test_fused_adam_takes_the_plain_adam_steps():
     """The trainer's Adam (fused kernel) = torch's plain per-parameter Adam over several steps,
     for matrices, vectors and a 0-d parameter (log α), to 1e-5."""
-    from kshot_paper.trainer import adam
+    from kshot_paper.trainer_state import adam
 
     g = torch.Generator().manual_seed(0)
     shapes = [(7, 5), (5,), ()]

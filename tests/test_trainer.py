@@ -396,16 +396,16 @@ def test_long_preset_gives_every_mujoco_benchmark_the_same_env_step_budget():
 def test_a_run_validates_its_config_once(monkeypatch):
     """run_training leaves the validation to KShotTrainer (one check, one place)."""
     import kshot_paper.train as train_module
-    import kshot_paper.trainer as trainer_module
+    import kshot_paper.trainer_state as state_module
 
     calls = []
-    original = trainer_module.validate_config
+    original = state_module.validate_config
 
     def counting(cfg):
         calls.append(1)
         original(cfg)
 
-    monkeypatch.setattr(trainer_module, "validate_config", counting)
+    monkeypatch.setattr(state_module, "validate_config", counting)
     monkeypatch.setattr(train_module, "validate_config", counting, raising=False)
     run("nav2d", "smoke", n_iterations=1)
     assert len(calls) == 1
@@ -499,7 +499,7 @@ def test_device_key_cpu_given_explicitly_gives_the_default_run_bit_for_bit():
 
 
 def test_device_key_is_validated_and_cuda_without_a_gpu_is_a_clear_error():
-    from kshot_paper.trainer import resolve_device
+    from kshot_paper.trainer_state import resolve_device
 
     with pytest.raises(ConfigError, match="device='tpu'"):
         KShotTrainer(_smoke_cfg(device="tpu"))
