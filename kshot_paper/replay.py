@@ -8,6 +8,8 @@ c_t = enc(τ_{1:t-1}) and c_{t+1} = enc(τ_{1:t})).
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
+
 import numpy as np
 import torch
 
@@ -169,3 +171,22 @@ def bootstrap_inputs(
             last = batch["episode_end"]
         not_done = torch.where(last, torch.zeros_like(not_done), not_done)
     return boot, not_done
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """The transitions of one critic step (eqs. (9)-(10)), of any leading shape: s_t, a_t, r_t,
+    the context c_t they were taken in, c_{t+1} for the bootstrap target, the state that target
+    bootstraps from and whether it does (``not_done``, from :func:`bootstrap_inputs`)."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    rew: torch.Tensor
+    c_t: torch.Tensor
+    c_next: torch.Tensor
+    boot_obs: torch.Tensor
+    not_done: torch.Tensor
+
+    def select(self, mask: torch.Tensor) -> Transitions:
+        """The transitions where ``mask`` is true, gathered into one ``[n, ·]`` batch."""
+        return Transitions(*(getattr(self, f.name)[mask] for f in fields(self)))

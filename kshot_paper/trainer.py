@@ -29,7 +29,7 @@ from kshot_paper import adaptation as adapt_eqs
 from kshot_paper import objectives
 from kshot_paper.critic_check import compare_with_returns, soft_returns
 from kshot_paper.networks import soft_update
-from kshot_paper.replay import bootstrap_inputs, concat_phases
+from kshot_paper.replay import Transitions, bootstrap_inputs, concat_phases
 
 # the rules live in kshot_paper.rules; these names stay importable from here too
 from kshot_paper.rules import (  # noqa: F401
@@ -269,18 +269,19 @@ class KShotTrainer(TrainerState):
                 c_next = self.encoder_target.sequence(batch["obs"], batch["act"], batch["rew"],
                                                       batch["next_obs"], batch["lengths"])[:, 1:]
         eps = self._batch_noise(batch)
-        obs, act, rew = batch["obs"], batch["act"], batch["rew"]
+        step = Transitions(batch["obs"], batch["act"], batch["rew"], c_t, c_next, boot_obs,
+                           not_done)
         if not bool(mask.all()):
-            obs, act, rew, c_t, c_next, boot_obs, not_done, eps = (
-                x[mask] for x in (obs, act, rew, c_t, c_next, boot_obs, not_done, eps))
-            mask = None
-        return self.critic_step(obs, act, rew, c_t, c_next, boot_obs, not_done, eps, mask)
+            step, eps, mask = step.select(mask), eps[mask], None
+        return self.critic_step(step, eps, mask)
 
-    def critic_step(self, obs, act, rew, c_t, c_next, boot_obs, not_done, eps,
-                    mask=None) -> dict[str, float]:
+    def critic_step(self, step: Transitions, eps: torch.Tensor,
+                    mask: torch.Tensor | None = None) -> dict[str, float]:
         """One step of L^Q (eq. 9) for ψ and φ and L^V (eq. 10) for η, then η' (line 16), on
         transitions of any leading shape (``mask``: which of them count; None: all)."""
         cfg = self.cfg
+        obs, act, rew, c_t = step.obs, step.act, step.rew, step.c_t
+        c_next, boot_obs, not_done = step.c_next, step.boot_obs, step.not_done
         with torch.no_grad():
             v_next = self.v_target(boot_obs, c_next)
         loss_q = sum(objectives.q_loss(q_pred, cfg["reward_scale"] * rew, v_next,
@@ -317,8 +318,9 @@ class KShotTrainer(TrainerState):
         drawn from their valid slots. ``reuse`` draws them from the sequences encoded last,
         their contexts detached: no LSTM pass, and φ does not move on that step (the cost of
         the encoding is shared by ``encoder_every`` critic steps). Returns the critic step's
-        inputs (flat ``[n, ·]``) and the sequences with their contexts (``None, None`` for the
-        oracle), which the adapting methods' replay meta-update still needs whole.
+        :class:`~kshot_paper.replay.Transitions` (flat ``[n, ·]``) and the sequences with their
+        contexts (``None, None`` for the oracle), which the adapting methods' replay
+        meta-update still needs whole.
         """
         cfg = self.cfg
         n, across = cfg["batch_transitions"], cfg["bootstrap_across_episodes"]
@@ -327,9 +329,8 @@ class KShotTrainer(TrainerState):
                    self.replay.sample_transitions(n, self.rngs.np).items()}
             boot_obs, not_done = bootstrap_inputs(win, across, cfg["finite_horizon"])
             c = win["task"]
-            step = {"obs": win["obs"][:, 0], "act": win["act"][:, 0], "rew": win["rew"][:, 0],
-                    "c_t": c, "c_next": c, "boot_obs": boot_obs[:, 0],
-                    "not_done": not_done[:, 0]}
+            step = Transitions(win["obs"][:, 0], win["act"][:, 0], win["rew"][:, 0], c, c,
+                               boot_obs[:, 0], not_done[:, 0])
             return step, None, None
         if reuse and self._encoded is not None:
             batch, ctx_all, c_next, boot_obs, not_done = self._encoded
@@ -346,9 +347,8 @@ class KShotTrainer(TrainerState):
         slots = batch["mask"].nonzero()  # [valid, 2]: (sequence, t)
         pick = torch.from_numpy(self.rngs.np.integers(0, slots.shape[0], size=n))
         b, t = slots[pick.to(slots.device)].unbind(1)
-        step = {"obs": batch["obs"][b, t], "act": batch["act"][b, t], "rew": batch["rew"][b, t],
-                "c_t": ctx_all[b, t], "c_next": c_next[b, t], "boot_obs": boot_obs[b, t],
-                "not_done": not_done[b, t]}
+        step = Transitions(batch["obs"][b, t], batch["act"][b, t], batch["rew"][b, t],
+                           ctx_all[b, t], c_next[b, t], boot_obs[b, t], not_done[b, t])
         return step, batch, ctx_all
 
     def transition_updates(self, meta: bool, reuse: bool = False) -> dict[str, float]:
@@ -357,11 +357,11 @@ class KShotTrainer(TrainerState):
         a method that does not adapt (the oracle, context only), the replay meta-update on the
         whole sequences for one that does."""
         step, batch, ctx_all = self.transition_batch(reuse)
-        eps = torch.randn(step["obs"].shape[0], self.act_dim,
+        eps = torch.randn(step.obs.shape[0], self.act_dim,
                           generator=self.rngs.torch).to(self.device)
-        update = self.critic_step(**step, eps=eps)
+        update = self.critic_step(step, eps)
         if meta and self.cfg["adaptation"] == "none":
-            update.update(self.transition_policy_update(step["obs"], step["c_t"]))
+            update.update(self.transition_policy_update(step.obs, step.c_t))
         elif meta:
             update.update(self.replay_meta_update(batch, ctx_all))
         return update

@@ -560,16 +560,16 @@ def test_oracle_transition_batch_is_eq9_on_independent_transitions_with_the_task
     tr.iterate()
     step, batch, ctx_all = tr.transition_batch()
     assert batch is None and ctx_all is None
-    assert step["obs"].shape == (40, tr.obs_dim) and step["c_t"].shape == (40, tr.task_dim)
+    assert step.obs.shape == (40, tr.obs_dim) and step.c_t.shape == (40, tr.task_dim)
     stored = {tuple(f) for f in tr.replay.task[:len(tr.replay)]}
-    assert {tuple(c.tolist()) for c in step["c_t"]} <= stored
-    torch.testing.assert_close(step["c_t"], step["c_next"])
+    assert {tuple(c.tolist()) for c in step.c_t} <= stored
+    torch.testing.assert_close(step.c_t, step.c_next)
     with torch.no_grad():
-        v_next = tr.v_target(step["boot_obs"], step["c_next"])
-        expected = sum(float(objectives.q_loss(q, tr.cfg["reward_scale"] * step["rew"], v_next,
-                                               tr.cfg["gamma"], step["not_done"]))
-                       for q in tr.q_net.heads(step["obs"], step["act"], step["c_t"]))
-    out = tr.critic_step(**step, eps=torch.zeros(40, tr.act_dim))
+        v_next = tr.v_target(step.boot_obs, step.c_next)
+        expected = sum(float(objectives.q_loss(q, tr.cfg["reward_scale"] * step.rew, v_next,
+                                               tr.cfg["gamma"], step.not_done))
+                       for q in tr.q_net.heads(step.obs, step.act, step.c_t))
+    out = tr.critic_step(step, torch.zeros(40, tr.act_dim))
     assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
 
 
@@ -578,10 +578,10 @@ def test_lstm_transition_batch_draws_valid_slots_and_trains_the_encoder_through_
     tr.iterate()
     step, batch, ctx_all = tr.transition_batch()
     valid_ctx = ctx_all[:, :-1][batch["mask"]].detach()
-    for c in step["c_t"].detach():  # every drawn context is one of a valid slot
+    for c in step.c_t.detach():  # every drawn context is one of a valid slot
         assert torch.isclose(valid_ctx, c).all(1).any()
     before = copy.deepcopy(tr.encoder.state_dict())
-    tr.critic_step(**step, eps=torch.zeros(30, tr.act_dim))
+    tr.critic_step(step, torch.zeros(30, tr.act_dim))
     assert any(not torch.equal(v, tr.encoder.state_dict()[k]) for k, v in before.items())
 
 
@@ -594,11 +594,11 @@ def test_transition_policy_step_ascends_the_soft_value_of_eq6_and_leaves_the_cri
     eps = torch.randn(25, tr.act_dim, generator=tr.rngs.torch)
     tr.rngs.torch.set_state(g_state)
     with torch.no_grad():
-        a, log_prob, _ = tr.policy(step["obs"], step["c_t"], eps)
-        expected = float((tr.q_net(step["obs"], a, step["c_t"]) - tr.alpha * log_prob).mean())
+        a, log_prob, _ = tr.policy(step.obs, step.c_t, eps)
+        expected = float((tr.q_net(step.obs, a, step.c_t) - tr.alpha * log_prob).mean())
     q_before = copy.deepcopy(tr.q_net.state_dict())
     theta = {k: v.detach().clone() for k, v in tr.policy.named_parameters()}
-    out = tr.transition_policy_update(step["obs"], step["c_t"])
+    out = tr.transition_policy_update(step.obs, step.c_t)
     assert -out["loss/meta_replay"] == pytest.approx(expected, rel=1e-5)
     assert all(torch.equal(v, tr.q_net.state_dict()[k]) for k, v in q_before.items())
     assert any(not torch.equal(v, theta[k]) for k, v in tr.policy.named_parameters())
@@ -654,8 +654,8 @@ def test_encoder_every_shares_one_encoding_between_critic_steps_and_moves_phi_on
     for u in range(4):
         before = copy.deepcopy(tr.encoder.state_dict())
         step, batch, _ = tr.transition_batch(reuse=u % 3 > 0)
-        assert step["c_t"].requires_grad == (u % 3 == 0)
-        tr.critic_step(**step, eps=torch.zeros(20, tr.act_dim))
+        assert step.c_t.requires_grad == (u % 3 == 0)
+        tr.critic_step(step, torch.zeros(20, tr.act_dim))
         moved.append(any(not torch.equal(v, tr.encoder.state_dict()[k])
                          for k, v in before.items()))
     assert len(calls) == 2 and moved == [True, False, False, True]
