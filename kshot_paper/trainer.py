@@ -11,6 +11,14 @@ it); each line calls one method of :class:`KShotTrainer` named after a step of A
     L^Q, L^V steps for ψ, η, φ           -> critic_update          (lines 9-10, 13-15)
     η' ← (1 − δ) η' + δ η                -> inside critic_update   (line 16)
 
+What is not a step of Algorithm 1 lives apart, and :class:`KShotTrainer` inherits it:
+:class:`~kshot_paper.trainer_state.TrainerState` builds the parts of a run from its config
+(environments, networks, optimizers, α, the replay buffer, the random streams), draws the noise
+and the reset seeds, checks that losses and parameters stay finite and saves and restores the
+checkpoint state; :class:`~kshot_paper.replay_updates.ReplayUpdates` holds the off-policy
+additions run inside the critic loop (critic steps on transition batches, the replay
+meta-updates); :class:`~kshot_paper.critic_check.CriticCheck` the critic diagnostic.
+
 The references run through the same methods: ``adaptation=none`` skips the gradient step
 (θ' = θ, context only), ``adaptation=score`` adapts with eq. (12), ``method=oracle`` replaces
 the LSTM context by the true task's features (and does not adapt), ``method=random`` acts
@@ -27,9 +35,10 @@ import torch
 
 from kshot_paper import adaptation as adapt_eqs
 from kshot_paper import objectives
-from kshot_paper.critic_check import compare_with_returns, soft_returns
+from kshot_paper.critic_check import CriticCheck
 from kshot_paper.networks import soft_update
 from kshot_paper.replay import Transitions, bootstrap_inputs, concat_phases
+from kshot_paper.replay_updates import ReplayUpdates
 
 # the rules live in kshot_paper.rules; these names stay importable from here too
 from kshot_paper.rules import (  # noqa: F401
@@ -62,7 +71,7 @@ from kshot_paper.trainer_state import (
 )
 
 
-class KShotTrainer(TrainerState):
+class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
     """Algorithm 1 on the parts of one run (:class:`~kshot_paper.trainer_state.TrainerState`
     builds them from the config); one method per step."""
 
@@ -204,40 +213,6 @@ class KShotTrainer(TrainerState):
         return {"loss/meta": -float(j_meta.detach()), "loss/explore": -float(j_explore.detach()),
                 "adapt/step_norm": float(step.detach().sqrt().mean()), **temperature}
 
-    @torch.no_grad()
-    def critic_check(self, params, trial: Phase, test: Phase,
-                     seqs: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
-        """How far Q_ψ is from what the acting policies earned on this iteration's sequences.
-
-        For every step of the trial ⊕ test sequence, the Monte-Carlo soft return
-        G_t = s·r_t + Σ_{k≥1} γ^k (s·r_{t+k} − α log π(a_{t+k}|·)) (the target eq. (9) estimates,
-        with π = μ_θ in the trials and θ'_i in the test; s the reward scale) against
-        Q_ψ(s_t, a_t|c_t) of the action taken. Reported as means over trial and test states:
-        ``critic/q_trial`` vs ``critic/return_trial``, ``critic/q_test`` vs ``critic/return_test``.
-        Across-episode bootstrapping decides where the return stops: at the sequence's end, or
-        (without it) at each episode's end, where the critic bootstraps instead, so the trial
-        comparison is only made with it. A diagnostic, not used by any update. ``seqs`` is
-        ``concat_phases(trial, test)`` if the caller has it already.
-        """
-        cfg = self.cfg
-        seqs = concat_phases(trial, test) if seqs is None else seqs
-        valid = seqs["valid"]
-        q = self.q_net(seqs["obs"], seqs["act"], torch.cat([trial.context, test.context], 1))
-        lp_trial = self.policy(trial.obs, trial.context, trial.eps)[1]
-        lp_test = adapt_eqs.batched_policy(self.policy, params, test.obs, test.context,
-                                           test.eps)[1]
-        lp = torch.cat([lp_trial, lp_test], 1)
-        stop = seqs["terminated"].clone()  # no bootstrap past a termination
-        if not cfg["bootstrap_across_episodes"]:
-            stop |= seqs["episode_end"]
-        g = soft_returns(cfg["reward_scale"] * seqs["rew"], lp, valid, stop, self.alpha,
-                         cfg["gamma"])
-        cut = trial.obs.shape[1]
-        parts = {"test": slice(cut, None)}
-        if cfg["bootstrap_across_episodes"]:
-            parts["trial"] = slice(None, cut)
-        return compare_with_returns(q, g, valid, parts)
-
     def replay_batch(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Line 9: whole task sequences from D, contexts recomputed by the current encoder.
 
@@ -307,154 +282,6 @@ class KShotTrainer(TrainerState):
         if self.encoder_target is not None:
             soft_update(self.encoder_target, self.encoder, cfg["delta"])
         return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
-
-    def transition_batch(self, reuse: bool = False):
-        """``batch_transitions`` independent transitions for one critic step (a PEARL-style
-        batch, instead of every slot of ``batch_sequences`` whole sequences).
-
-        The oracle's context needs no sequence: the transitions are drawn from the whole of D.
-        With the LSTM context, ``batch_sequences`` sequences are drawn and encoded as in
-        :meth:`replay_batch` (φ gets L^Q's gradient through them), and the transitions are
-        drawn from their valid slots. ``reuse`` draws them from the sequences encoded last,
-        their contexts detached: no LSTM pass, and φ does not move on that step (the cost of
-        the encoding is shared by ``encoder_every`` critic steps). Returns the critic step's
-        :class:`~kshot_paper.replay.Transitions` (flat ``[n, ·]``) and the sequences with their
-        contexts (``None, None`` for the oracle), which the adapting methods' replay
-        meta-update still needs whole.
-        """
-        cfg = self.cfg
-        n, across = cfg["batch_transitions"], cfg["bootstrap_across_episodes"]
-        if self.oracle:
-            win = {k: v.to(self.device) for k, v in
-                   self.replay.sample_transitions(n, self.rngs.np).items()}
-            boot_obs, not_done = bootstrap_inputs(win, across, cfg["finite_horizon"])
-            c = win["task"]
-            step = Transitions(win["obs"][:, 0], win["act"][:, 0], win["rew"][:, 0], c, c,
-                               boot_obs[:, 0], not_done[:, 0])
-            return step, None, None
-        if reuse and self._encoded is not None:
-            batch, ctx_all, c_next, boot_obs, not_done = self._encoded
-        else:
-            batch, ctx_all = self.replay_batch()
-            boot_obs, not_done = bootstrap_inputs(batch, across, cfg["finite_horizon"])
-            c_next = ctx_all[:, 1:]
-            if self.encoder_target is not None:
-                with torch.no_grad():
-                    c_next = self.encoder_target.sequence(
-                        batch["obs"], batch["act"], batch["rew"], batch["next_obs"],
-                        batch["lengths"])[:, 1:]
-            self._encoded = (batch, ctx_all.detach(), c_next.detach(), boot_obs, not_done)
-        slots = batch["mask"].nonzero()  # [valid, 2]: (sequence, t)
-        pick = torch.from_numpy(self.rngs.np.integers(0, slots.shape[0], size=n))
-        b, t = slots[pick.to(slots.device)].unbind(1)
-        step = Transitions(batch["obs"][b, t], batch["act"][b, t], batch["rew"][b, t],
-                           ctx_all[b, t], c_next[b, t], boot_obs[b, t], not_done[b, t])
-        return step, batch, ctx_all
-
-    def transition_updates(self, meta: bool, reuse: bool = False) -> dict[str, float]:
-        """One critic step on :meth:`transition_batch` (``reuse``: of the sequences encoded
-        last), then (``meta``) one θ step: SAC's own policy step J^SAC on the same states for
-        a method that does not adapt (the oracle, context only), the replay meta-update on the
-        whole sequences for one that does."""
-        step, batch, ctx_all = self.transition_batch(reuse)
-        eps = torch.randn(step.obs.shape[0], self.act_dim,
-                          generator=self.rngs.torch).to(self.device)
-        update = self.critic_step(step, eps)
-        if meta and self.cfg["adaptation"] == "none":
-            update.update(self.transition_policy_update(step.obs, step.c_t))
-        elif meta:
-            update.update(self.replay_meta_update(batch, ctx_all))
-        return update
-
-    def transition_policy_update(self, obs, ctx) -> dict[str, float]:
-        """SAC's policy step on independent transitions: ascend J^SAC(θ) = mean of
-        Q(s, ã) − α log π_θ(ã|s, c) (eq. 6, reparameterized) over them, contexts detached."""
-        eps = torch.randn(obs.shape[0], self.act_dim, generator=self.rngs.torch).to(self.device)
-        objective = adapt_eqs.critic_meta_objective(
-            self.stacked_theta(1), self.policy, self.q_net, obs[None], ctx.detach()[None],
-            eps[None], self.alpha)
-        self._ascend_theta(objective, "the policy step (eq. 6)", "objective")
-        return {"loss/meta_replay": -float(objective.detach())}
-
-    def _ascend_theta(self, objective: torch.Tensor, where: str, name: str) -> None:
-        """One Adam step of θ up ``objective``, refusing a non-finite objective or θ."""
-        check_finite(self._at(where), **{name: objective})
-        self.policy_opt.zero_grad(set_to_none=True)
-        (-objective).backward()
-        self._clip(self.policy.parameters())
-        self.policy_opt.step()
-        check_finite_parameters(self._at(where), policy=self.policy)
-
-    def replay_meta_update(self, batch, ctx_all, split: bool = True) -> dict[str, float]:
-        """Extra meta-updates from D (an off-policy addition to Algorithm 1, as PEARL trains
-        from replay): θ'_i = U(θ, trial part of sequence i) by eq. (17), then the critic outer
-        objective on its test part, plus ``explore_weight`` · J^SAC(θ) on the trial part.
-
-        The stored sequences were sampled by older policies, so ε is drawn afresh (eq. 17's
-        ε_i ~ N(0, 1)); the contexts are the current encoder's, detached. When no sequence of
-        the batch ended early, its trial part is exactly the first K·H slots and its test part
-        the rest: both are then cut out (``split``) rather than masked, which computes the
-        same objectives (tested) on a quarter to three quarters of the states.
-        """
-        objective, j_meta = self.replay_meta_objective(batch, ctx_all, split)
-        self._ascend_theta(objective, "the replay meta-update", "meta_objective")
-        return {"loss/meta_replay": -float(j_meta.detach())}
-
-    def replay_meta_objective(self, batch, ctx_all, split: bool = True, *,
-                              adaptation: str | None = None, inner_lr: float | None = None,
-                              first_order: bool | None = None):
-        """The objective :meth:`replay_meta_update` ascends, and its critic part J_meta: a
-        function of θ (the policy's parameters) through θ'_i. ``adaptation``, ``inner_lr`` and
-        ``first_order`` override the config's (``kshot_paper.gradient_check`` compares the
-        estimators on one batch); the draws of ε come from ``self.rngs.torch`` in the same
-        order whatever they are.
-        """
-        cfg = self.cfg
-        adaptation = cfg["adaptation"] if adaptation is None else adaptation
-        inner_lr = cfg["inner_lr"] if inner_lr is None else inner_lr
-        first_order = cfg["first_order"] if first_order is None else first_order
-        ctx = ctx_all[:, :-1].detach()
-        obs = batch["obs"]
-        # every draw on the full shape, so that the split and the masked path see the same ε
-        noise = self._batch_noise(batch) if adaptation != "none" else None
-        eps = self._batch_noise(batch)
-        cut = self._trial_length(batch) if split else None
-        if cut is None:
-            trial = test = slice(None)
-            trial_mask = batch["mask"] & ~batch["is_test"]
-            test_mask = batch["mask"] & batch["is_test"]
-        else:
-            trial, test = slice(None, cut), slice(cut, None)
-            trial_mask = test_mask = None
-        stacked = self.stacked_theta(ctx.shape[0])
-        if adaptation == "none":
-            params = stacked
-        else:
-            noise = noise[:, trial]  # the replay keeps ε; an estimator of pre-tanh actions
-            if adapt_eqs.ESTIMATORS[adaptation].noise == "pre_tanh":  # gets them from it
-                noise = self.policy(obs[:, trial], ctx[:, trial], noise)[2].detach()
-            params = adapt_eqs.adapt_tasks(
-                adapt_eqs.AdaptationStep(self.policy, self.q_net, inner_lr, self.alpha,
-                                         adaptation, first_order),
-                adapt_eqs.TrialBuffers(obs[:, trial], ctx[:, trial], noise, trial_mask))
-        j_meta = adapt_eqs.critic_meta_objective(params, self.policy, self.q_net, obs[:, test],
-                                                 ctx[:, test], eps[:, test], self.alpha,
-                                                 mask=test_mask)
-        objective = j_meta
-        if cfg["explore_weight"] > 0:
-            objective = objective + cfg["explore_weight"] * adapt_eqs.critic_meta_objective(
-                stacked, self.policy, self.q_net, obs[:, trial], ctx[:, trial], eps[:, trial],
-                self.alpha, mask=trial_mask)
-        return objective, j_meta
-
-    def _trial_length(self, batch) -> int | None:
-        """K·H if every sequence of the batch is complete (trials first, then the test)."""
-        cut = self.cfg["trials"] * self.cfg["horizon"]
-        if batch["mask"].shape[1] != self.replay.max_len or not bool(batch["mask"].all()):
-            return None
-        if batch["is_test"][:, :cut].any() or not batch["is_test"][:, cut:].all():
-            return None
-        return cut
 
     def _clip(self, params) -> None:
         if self.cfg["max_grad_norm"] > 0:
