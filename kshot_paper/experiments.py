@@ -532,33 +532,75 @@ def _reason(err: BaseException) -> str:
     return f"{type(cause).__name__}: {text}"
 
 
-def sweep(specs: list[RunSpec], store: str | Path, publish_dir: str | Path | None = None, *,
-          address: str | None = None, parallel: int | None = None, retries: int = 2,
-          busy_poll: float = 30.0, stop_grace: float = 60.0) -> SweepResult:
+@dataclass(frozen=True)
+class SweepOptions:
+    """How a sweep runs its runs: on the Ray cluster at ``address`` (default ``RAY_ADDRESS``),
+    else on a private Ray on this machine with ``parallel`` CPUs (default: one per core); a
+    failed or lost run up to ``retries`` more times; a run that another live sweep holds asked
+    about again every ``busy_poll`` s; a stopped run given ``stop_grace`` s to write its record
+    after SIGINT."""
+
+    address: str | None = None
+    parallel: int | None = None
+    retries: int = 2
+    busy_poll: float = 30.0
+    stop_grace: float = 60.0
+
+
+def sweep(specs: list[RunSpec], store: str | Path, publish_dir: str | Path | None = None,
+          options: SweepOptions | None = None) -> SweepResult:
     """Make sure every spec has a COMPLETED record in ``store``, each run a Ray task.
 
     Runs COMPLETED in ``publish_dir`` or ``store`` are skipped; the others are trained (a
     killed one resumes from its checkpoint), a failed or lost one (its worker or node died)
-    up to ``retries`` more times, each retry resuming from the last checkpoint. A run that
-    another live sweep holds is waited for (checked every ``busy_poll`` s). Ctrl-C stops
-    the sweep: running runs get SIGINT (INTERRUPTED records, checkpoints kept) and the
-    result says ``interrupted``. Ray starts only when there is something to run.
+    up to ``options.retries`` more times, each retry resuming from the last checkpoint. A run
+    that another live sweep holds is waited for (checked every ``options.busy_poll`` s).
+    Ctrl-C stops the sweep: running runs get SIGINT (INTERRUPTED records, checkpoints kept)
+    and the result says ``interrupted``. Ray starts only when there is something to run
+    (:class:`SweepOptions`: where and how).
 
     Raises :class:`StaleRecordError` before anything runs when a spec's published folder
     holds a record trained with another config than the spec's now (a preset changed).
     """
+    options = options or SweepOptions()
     expected = [expected_config(spec) for spec in specs]
     if publish_dir is not None:
-        stale = stale_records(specs, publish_dir, expected)
-        if stale:
-            raise StaleRecordError(
-                f"{len(stale)} published records were trained with another config than the "
-                f"preset's now, and would be neither skipped nor overwritten:\n  "
-                + "\n  ".join(stale) + "\nMove them out of the way (to keep them as a "
-                "reference), or give the old values with --set (run_grid: updates=) to "
-                "extend that set; nothing was run")
+        _refuse_stale(specs, publish_dir, expected)
     store = Path(store)
     store.mkdir(parents=True, exist_ok=True)
+    result, todo = _skip_completed(specs, store, publish_dir, expected)
+    if not todo:
+        return result
+    desc = ", ".join(sorted({f"{specs[i].benchmark}/{specs[i].preset}" for i in todo}))
+    bar = tqdm(total=len(todo), desc=f"{desc} runs", unit="run")
+    tasks = _SweepTasks(result, expected, store, publish_dir, options, bar)
+    try:
+        with ray_session(options.address, options.parallel) as ray:
+            tasks.run(ray, todo)
+    except KeyboardInterrupt:  # during Ray's start or the stop: Ray is shut down
+        result.interrupted = True
+    finally:
+        bar.close()
+    return result
+
+
+def _refuse_stale(specs: list[RunSpec], publish_dir: str | Path, expected: list[dict]) -> None:
+    """:class:`StaleRecordError` naming every published record of another config than its
+    spec's now."""
+    stale = stale_records(specs, publish_dir, expected)
+    if stale:
+        raise StaleRecordError(
+            f"{len(stale)} published records were trained with another config than the "
+            f"preset's now, and would be neither skipped nor overwritten:\n  "
+            + "\n  ".join(stale) + "\nMove them out of the way (to keep them as a "
+            "reference), or give the old values with --set (run_grid: Grid(updates=)) to "
+            "extend that set; nothing was run")
+
+
+def _skip_completed(specs: list[RunSpec], store: Path, publish_dir: str | Path | None,
+                    expected: list[dict]) -> tuple[SweepResult, list[int]]:
+    """The sweep's result with the runs COMPLETED before marked skipped (and said so), and the
+    indices of the runs still to train."""
     result = SweepResult(list(specs))
     todo = []
     for i, spec in enumerate(specs):
@@ -571,92 +613,114 @@ def sweep(specs: list[RunSpec], store: str | Path, publish_dir: str | Path | Non
     if skipped:
         say(f"skipped {len(skipped)} of {len(specs)} runs, COMPLETED before: "
             + ", ".join(specs[i].name for i in skipped))
-    if not todo:
-        return result
-    desc = ", ".join(sorted({f"{specs[i].benchmark}/{specs[i].preset}" for i in todo}))
-    bar = tqdm(total=len(todo), desc=f"{desc} runs", unit="run")
-    args = (str(store.resolve()), str(Path(publish_dir).resolve()) if publish_dir else None)
-    try:
-        with ray_session(address, parallel) as ray:
-            cpus = int(ray.cluster_resources().get("CPU", 0))
-            say(f"Ray at {ray.get_runtime_context().gcs_address}: {cpus} CPUs", bar)
-            progress = SweepProgress(len(todo), cpus or 1,
-                                     [training_minutes(result.records[i]) for i in skipped])
-            say(progress.start_line(), bar)
-            task = ray.remote(num_cpus=1, max_retries=0)(run_one)
-            pending: dict = {}  # object ref → spec index
-            attempts = [0] * len(specs)
-            waiting: list[tuple[float, int]] = []  # (when to ask again, index): busy runs
+    return result, todo
 
-            def submit(i: int, attempt: bool = True) -> None:
-                attempts[i] += attempt
-                pending[task.remote(specs[i], *args, stop_grace=stop_grace,
-                                    expected=expected[i])] = i
 
-            for i in todo:
-                submit(i)
-            try:
-                while pending or waiting:
-                    for item in [w for w in waiting if w[0] <= time.monotonic()]:
-                        waiting.remove(item)
-                        submit(item[1], attempt=False)
-                    if not pending:  # only runs that another sweep holds
-                        time.sleep(0.5)
-                        continue
-                    ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
-                    for ref in ready:
-                        i = pending.pop(ref)
-                        name = specs[i].name
-                        try:
-                            out = ray.get(ref)
-                        except ray.exceptions.RayError as err:
-                            reason = _reason(err)
-                            if attempts[i] <= retries:
-                                say(f"{name}: attempt {attempts[i]} failed "
-                                    f"({reason.splitlines()[0]}); retrying", bar)
-                                submit(i)
-                            else:
-                                result.status[i], result.errors[i] = "failed", reason
-                                bar.update(1)
-                                say(progress.finished(name, f"FAILED after {attempts[i]} "
-                                                      f"attempts: {reason}"), bar)
-                            continue
-                        if out["status"] == "busy":
-                            if not any(j == i for _, j in waiting):
-                                who = out["holder"]
-                                say(f"{name}: another sweep runs it (host "
-                                    f"{who.get('host')}, pid {who.get('pid')}); "
-                                    "waiting for it", bar)
-                            waiting.append((time.monotonic() + busy_poll, i))
-                            continue
-                        result.records[i] = load_record(out["path"])
-                        result.status[i] = out["status"]
-                        bar.update(1)
-                        if out["status"] == "skipped":
-                            say(progress.finished(name, "COMPLETED by another sweep"), bar)
-                            continue
-                        resumed = (f", resumed from run {Path(out['resumed_from']).name}"
-                                   if out["resumed_from"] else "")
-                        say(progress.finished(name, f"test return {out['test_return']:.2f} "
-                                              f"after {out['env_steps']} env steps{resumed}"),
-                            bar)
-            except KeyboardInterrupt:
-                result.interrupted = True
-                say(f"stopping: {len(pending)} runs get SIGINT and stay resumable", bar)
-                for ref in pending:
-                    ray.cancel(ref)
-                # A cancelled ref is ready at once; the run is stopped when its lock is free
-                # (task and subprocess gone), and only then may Ray shut down.
-                deadline = time.monotonic() + stop_grace + 5
-                for i in pending.values():
-                    lock = RunLock(specs[i], store)
-                    if lock.acquire(wait=max(0.0, deadline - time.monotonic())):
-                        lock.release()
-    except KeyboardInterrupt:  # during Ray's start or the stop above: Ray is shut down
-        result.interrupted = True
-    finally:
-        bar.close()
-    return result
+class _SweepTasks:
+    """A sweep's Ray tasks: submits one per run to train, collects what each gave into the
+    result (one progress line each), retries a failed one, waits for one that another sweep
+    holds, and on Ctrl-C stops them all."""
+
+    def __init__(self, result: SweepResult, expected: list[dict], store: Path,
+                 publish_dir: str | Path | None, options: SweepOptions, bar: tqdm):
+        self.result, self.specs, self.expected = result, result.specs, expected
+        self.store, self.options, self.bar = store, options, bar
+        self.args = (str(store.resolve()), str(Path(publish_dir).resolve()) if publish_dir
+                     else None)
+        self.pending: dict = {}  # object ref → spec index
+        self.attempts = [0] * len(self.specs)
+        self.waiting: list[tuple[float, int]] = []  # (when to ask again, index): busy runs
+
+    def run(self, ray, todo: list[int]) -> None:
+        """Train the runs ``todo`` (spec indices) on ``ray`` until each has an outcome."""
+        self.ray = ray
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        say(f"Ray at {ray.get_runtime_context().gcs_address}: {cpus} CPUs", self.bar)
+        recorded = [training_minutes(self.result.records[i])
+                    for i in range(len(self.specs)) if self.result.status[i] == "skipped"]
+        self.progress = SweepProgress(len(todo), cpus or 1, recorded)
+        say(self.progress.start_line(), self.bar)
+        self.task = ray.remote(num_cpus=1, max_retries=0)(run_one)
+        for i in todo:
+            self.submit(i)
+        try:
+            while self.pending or self.waiting:
+                for item in [w for w in self.waiting if w[0] <= time.monotonic()]:
+                    self.waiting.remove(item)
+                    self.submit(item[1], attempt=False)
+                if not self.pending:  # only runs that another sweep holds
+                    time.sleep(0.5)
+                    continue
+                ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=0.5)
+                for ref in ready:
+                    self.collect(ref)
+        except KeyboardInterrupt:
+            self.stop()
+
+    def submit(self, i: int, attempt: bool = True) -> None:
+        self.attempts[i] += attempt
+        self.pending[self.task.remote(self.specs[i], *self.args,
+                                      stop_grace=self.options.stop_grace,
+                                      expected=self.expected[i])] = i
+
+    def collect(self, ref) -> None:
+        """What the finished task ``ref`` gave: a record, an error or a run another sweep holds."""
+        i = self.pending.pop(ref)
+        try:
+            out = self.ray.get(ref)
+        except self.ray.exceptions.RayError as err:
+            self.failed(i, _reason(err))
+            return
+        if out["status"] == "busy":
+            self.busy(i, out)
+            return
+        self.finished(i, out)
+
+    def failed(self, i: int, reason: str) -> None:
+        name = self.specs[i].name
+        if self.attempts[i] <= self.options.retries:
+            say(f"{name}: attempt {self.attempts[i]} failed "
+                f"({reason.splitlines()[0]}); retrying", self.bar)
+            self.submit(i)
+            return
+        self.result.status[i], self.result.errors[i] = "failed", reason
+        self.bar.update(1)
+        say(self.progress.finished(name, f"FAILED after {self.attempts[i]} "
+                                   f"attempts: {reason}"), self.bar)
+
+    def busy(self, i: int, out: dict) -> None:
+        if not any(j == i for _, j in self.waiting):
+            who = out["holder"]
+            say(f"{self.specs[i].name}: another sweep runs it (host {who.get('host')}, pid "
+                f"{who.get('pid')}); waiting for it", self.bar)
+        self.waiting.append((time.monotonic() + self.options.busy_poll, i))
+
+    def finished(self, i: int, out: dict) -> None:
+        name = self.specs[i].name
+        self.result.records[i] = load_record(out["path"])
+        self.result.status[i] = out["status"]
+        self.bar.update(1)
+        if out["status"] == "skipped":
+            say(self.progress.finished(name, "COMPLETED by another sweep"), self.bar)
+            return
+        resumed = (f", resumed from run {Path(out['resumed_from']).name}"
+                   if out["resumed_from"] else "")
+        say(self.progress.finished(name, f"test return {out['test_return']:.2f} "
+                                   f"after {out['env_steps']} env steps{resumed}"), self.bar)
+
+    def stop(self) -> None:
+        """Ctrl-C: every pending run gets SIGINT; returns once each is stopped, resumable."""
+        self.result.interrupted = True
+        say(f"stopping: {len(self.pending)} runs get SIGINT and stay resumable", self.bar)
+        for ref in self.pending:
+            self.ray.cancel(ref)
+        # A cancelled ref is ready at once; the run is stopped when its lock is free
+        # (task and subprocess gone), and only then may Ray shut down.
+        deadline = time.monotonic() + self.options.stop_grace + 5
+        for i in self.pending.values():
+            lock = RunLock(self.specs[i], self.store)
+            if lock.acquire(wait=max(0.0, deadline - time.monotonic())):
+                lock.release()
 
 
 # --- what a sweep would do, without doing it -----------------------------------------
@@ -793,29 +857,46 @@ def format_plan(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_grid(benchmark: str, preset: str, methods: dict[str, int] | list[str],
-             seeds: int | list[int] = 2, runs_dir: str | Path = "runs",
-             parallel: int | None = None, train: bool = True, updates: dict | None = None,
-             publish_dir: str | Path | None = None, address: str | None = None,
-             retries: int = 2) -> list[Record]:
-    """Make sure every (method, seed) has a COMPLETED record; returns the records.
+@dataclass(frozen=True)
+class Grid:
+    """What a grid trains: every (method, seed) of ``benchmark`` at ``preset``.
 
     ``methods`` maps a method name of :data:`METHODS` to its number of seeds (or is a list of
-    names, each with ``seeds`` seeds). A run already COMPLETED under ``publish_dir`` or
-    ``runs_dir`` (the store) is skipped; the others run as Ray tasks (:func:`sweep`: local
-    with ``parallel`` CPUs unless ``address`` or ``RAY_ADDRESS`` names a cluster), each run
-    that completes is published to ``publish_dir`` at once. Failed runs (after ``retries``)
-    raise, naming each run and its error, once the other runs are done; Ctrl-C raises
-    KeyboardInterrupt once every run is stopped and resumable.
+    names, each with ``seeds`` seeds); ``updates`` is a config update for every run.
     """
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"unknown methods {unknown}; allowed: {list(METHODS)}")
-    if isinstance(methods, list):
-        methods = {m: seeds if isinstance(seeds, int) else len(seeds) for m in methods}
-    extra = tuple(sorted((updates or {}).items()))
-    specs = [RunSpec(benchmark, preset, m, s, extra) for m, n in methods.items()
-             for s in range(1, n + 1)]
+
+    benchmark: str
+    preset: str
+    methods: dict[str, int] | list[str]
+    seeds: int | list[int] = 2
+    updates: dict | None = None
+
+    def specs(self) -> list[RunSpec]:
+        """One :class:`RunSpec` per (method, seed), seeds 1, 2, …; a ValueError for a method
+        that :data:`METHODS` does not name."""
+        methods, seeds = self.methods, self.seeds
+        unknown = [m for m in methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown methods {unknown}; allowed: {list(METHODS)}")
+        if isinstance(methods, list):
+            methods = {m: seeds if isinstance(seeds, int) else len(seeds) for m in methods}
+        extra = tuple(sorted((self.updates or {}).items()))
+        return [RunSpec(self.benchmark, self.preset, m, s, extra) for m, n in methods.items()
+                for s in range(1, n + 1)]
+
+
+def run_grid(grid: Grid, runs_dir: str | Path = "runs", publish_dir: str | Path | None = None,
+             train: bool = True, options: SweepOptions | None = None) -> list[Record]:
+    """Make sure every (method, seed) of ``grid`` has a COMPLETED record; returns the records.
+
+    A run already COMPLETED under ``publish_dir`` or ``runs_dir`` (the store) is skipped; the
+    others run as Ray tasks (:func:`sweep`: local unless ``options`` or ``RAY_ADDRESS`` names
+    a cluster), each run that completes is published to ``publish_dir`` at once. Failed runs
+    (after ``options.retries``) raise, naming each run and its error, once the other runs are
+    done; Ctrl-C raises KeyboardInterrupt once every run is stopped and resumable.
+    ``train=False`` only loads the records, and raises if one is missing.
+    """
+    specs = grid.specs()
     if not train:
         recs = [found(s, runs_dir, publish_dir) for s in specs]
         missing = [s for s, r in zip(specs, recs, strict=True) if r is None]
@@ -823,8 +904,7 @@ def run_grid(benchmark: str, preset: str, methods: dict[str, int] | list[str],
             raise FileNotFoundError(f"train=False but {len(missing)} runs have no record in "
                                     f"{runs_dir}: {[(s.method, s.seed) for s in missing]}")
         return recs
-    result = sweep(specs, runs_dir, publish_dir, address=address, parallel=parallel,
-                   retries=retries)
+    result = sweep(specs, runs_dir, publish_dir, options)
     if result.interrupted:
         raise KeyboardInterrupt(result.summary())
     if result.exit_status:
@@ -923,8 +1003,8 @@ def main(argv: list[str] | None = None) -> int:
         print(format_plan(plan(specs, store, publish_dir)))
         return 0
     try:
-        result = sweep(specs, store, publish_dir, address=args.address,
-                       parallel=args.parallel, retries=args.retries)
+        result = sweep(specs, store, publish_dir, SweepOptions(
+            address=args.address, parallel=args.parallel, retries=args.retries))
     except StaleRecordError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

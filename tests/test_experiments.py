@@ -15,8 +15,8 @@ from kshot_paper.records import Record, load_records
 def grid(tmp_path_factory):
     """Two smoke runs (method and random) trained once into ``runs``, published to ``pub``."""
     root = tmp_path_factory.mktemp("grid")
-    recs = experiments.run_grid("cheetah_dir", "smoke", {"kshot": 1, "random": 1},
-                                runs_dir=root / "runs", publish_dir=root / "pub")
+    smoke = experiments.Grid("cheetah_dir", "smoke", {"kshot": 1, "random": 1})
+    recs = experiments.run_grid(smoke, runs_dir=root / "runs", publish_dir=root / "pub")
     return root, recs
 
 
@@ -44,8 +44,8 @@ def test_published_records_drop_checkpoints_trajectories_and_machine_paths(grid)
 def test_a_committed_record_is_never_trained_again(grid, tmp_path):
     root, _ = grid
     # a fresh scratch folder: only the published records say the runs are done
-    recs = experiments.run_grid("cheetah_dir", "smoke", {"kshot": 1, "random": 1},
-                                runs_dir=tmp_path / "runs", publish_dir=root / "pub",
+    smoke = experiments.Grid("cheetah_dir", "smoke", {"kshot": 1, "random": 1})
+    recs = experiments.run_grid(smoke, runs_dir=tmp_path / "runs", publish_dir=root / "pub",
                                 train=False)
     assert all(r.path.parent == root / "pub" for r in recs)
     assert not list((tmp_path / "runs").glob("*/run.json"))
@@ -66,8 +66,8 @@ def test_a_killed_run_resumes_from_its_checkpoint(grid, tmp_path):
     (copy / "run.json").write_text(json.dumps(run_json))
     spec = experiments.RunSpec("cheetah_dir", "smoke", "kshot", 1)
     assert experiments.resumable(spec, scratch) == copy
-    experiments.run_grid("cheetah_dir", "smoke", {"kshot": 1}, runs_dir=scratch,
-                         publish_dir=tmp_path / "pub")
+    experiments.run_grid(experiments.Grid("cheetah_dir", "smoke", {"kshot": 1}),
+                         runs_dir=scratch, publish_dir=tmp_path / "pub")
     new = experiments.existing(spec, scratch)
     assert new.path == scratch / "2"
     assert new.info["resumed_from"]["path"] == str(copy)
@@ -131,8 +131,8 @@ def test_a_completed_run_missing_from_the_published_records_is_published(grid, t
     pub = tmp_path / "pub"
     shutil.copytree(root / "pub", pub)
     shutil.rmtree(pub / "random_seed1")
-    recs = experiments.run_grid("cheetah_dir", "smoke", {"kshot": 1, "random": 1},
-                                runs_dir=root / "runs", publish_dir=pub, train=False)
+    smoke = experiments.Grid("cheetah_dir", "smoke", {"kshot": 1, "random": 1})
+    recs = experiments.run_grid(smoke, runs_dir=root / "runs", publish_dir=pub, train=False)
     assert [r.path for r in recs] == [pub / "kshot_seed1", pub / "random_seed1"]
     assert (pub / "random_seed1" / "metrics.json").read_text() == \
         (root / "pub" / "random_seed1" / "metrics.json").read_text()
