@@ -392,6 +392,10 @@ def ray_session(address: str | None = None, parallel: int | None = None):
     os.environ[_LOOPBACK_ENV] = "0"  # for Ray's own processes, which read it at import
     ray_constants.ENABLE_RAY_CLUSTER = False
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    # Ray raises its workers' niceness by 15 (to 19 under `nice -n 10`), so the runs of a
+    # sweep started under `nice` would lose the CPU to everything else; 0 keeps them at the
+    # sweep's own niceness (a cluster's workers follow what `ray start` was given)
+    os.environ.setdefault("RAY_worker_niceness", "0")
     # Ray's token authentication would otherwise write a token into ~/.ray for this private
     # instance: give it one of this process (its own processes inherit it)
     # (a token already at home, or one the user set, is Ray's to use as it is)

@@ -231,6 +231,9 @@ def test_without_an_address_ray_is_a_private_instance_on_the_loopback(cluster, m
         address = ray.get_runtime_context().gcs_address
         cpus = ray.cluster_resources()["CPU"]
         node_ip = ray.nodes()[0]["NodeManagerAddress"]
+        # its workers keep this process's niceness (Ray's default adds 15)
+        worker_nice = ray.get(ray.remote(lambda: os.nice(0)).remote())
+    assert worker_nice == os.nice(0)
     assert address.startswith("127.0.0.1:") and address != cluster[0]
     assert (cpus, node_ip) == (1, "127.0.0.1")
     assert not ray.is_initialized()  # and it is shut down at the end
