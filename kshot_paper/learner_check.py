@@ -500,23 +500,30 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
 def behaviour_figure(probes: Path = PROBES, figures_dir="figures") -> list[Path]:
     """``figures/behaviour_cheetah_dir_strong.png``: what the K trials and the test episode of
     the strong preset's learners do on cheetah_dir, per seed (rows: K-shot at each step size it
-    was trained with, then the oracle), from the records' ``behaviour.json``."""
+    was trained with, context only, then the oracle), from the records' ``behaviour.json``."""
     import matplotlib.pyplot as plt
 
     from kshot_paper.plots import behaviour_figure as draw
     from kshot_paper.plots import save
     from kshot_paper.records import load_records
 
-    keys = strong_key()
+    from kshot_paper.records import takes_a_step
+
+    keys = strong_key()  # the schedule: every step size, and the learners that take none
     rows = {}
     ours = [r for r in load_records(Path(probes) / "cheetah_dir") if "algo" not in r.config]
-    for rec in sorted(ours, key=lambda r: (r.config["method"] != "kshot", -r.config["inner_lr"],
-                                           r.config["seed"])):
+
+    def order(rec):  # K-shot at each step size, then context only, then the oracle
+        steps = takes_a_step(rec.config)
+        return (not steps, rec.config["method"] == "oracle",
+                -rec.config["inner_lr"] if steps else 0, rec.config["seed"])
+
+    for rec in sorted(ours, key=order):
         same = {k: rec.config.get(k) for k, _ in keys} == dict(keys)
-        if same and rec.behaviour and (rec.config["method"], rec.config["adaptation"]) != (
-                "kshot", "none"):  # context only has no strong run yet
+        if same and rec.behaviour:
             what = ("oracle" if rec.config["method"] == "oracle"
-                    else f"K-shot, β = {rec.config['inner_lr']:g}")
+                    else f"K-shot, β = {rec.config['inner_lr']:g}" if takes_a_step(rec.config)
+                    else "context only")
             rows[f"{what}, seed {rec.config['seed']}"] = rec
     if not rows:
         raise ValueError(f"no strong-preset record with behaviour.json under {probes}")
