@@ -923,8 +923,10 @@ def default_methods(preset: str) -> dict[str, int]:
         return {"kshot": 2, "score": 1, "none": 1, "oracle": 1, "random": 1}
     if preset == "quick":
         return {"kshot": 3, "score": 2, "none": 2, "oracle": 2, "random": 2}
-    if preset in ("long", "strong"):  # context only gets 3: the paired question is method vs it
+    if preset == "long":  # context only gets 3: the paired question is method vs it
         return {"kshot": 3, "none": 3, "oracle": 2, "random": 2, "score": 1}
+    if preset == "strong":  # the same, less random: it learns nothing, so long's records serve
+        return {"kshot": 3, "none": 3, "oracle": 2, "score": 1}
     return {m: 3 for m in METHODS}
 
 

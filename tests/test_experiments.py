@@ -108,9 +108,11 @@ def test_a_sweep_refuses_to_set_what_each_run_sets_itself(tmp_path, capsys, key)
 
 
 def test_long_and_strong_default_batches_meet_the_seed_counts():
-    for preset in ("long", "strong"):
-        assert experiments.default_methods(preset) == {"kshot": 3, "none": 3, "oracle": 2,
-                                                      "random": 2, "score": 1}
+    assert experiments.default_methods("long") == {"kshot": 3, "none": 3, "oracle": 2,
+                                                   "random": 2, "score": 1}
+    # the random policy learns nothing: a stronger learner needs no random runs of its own
+    assert experiments.default_methods("strong") == {"kshot": 3, "none": 3, "oracle": 2,
+                                                     "score": 1}
 
 
 def test_publish_refuses_an_unfinished_run(grid, tmp_path):
