@@ -505,9 +505,7 @@ def behaviour_figure(probes: Path = PROBES, figures_dir="figures") -> list[Path]
 
     from kshot_paper.plots import behaviour_figure as draw
     from kshot_paper.plots import save
-    from kshot_paper.records import load_records
-
-    from kshot_paper.records import takes_a_step
+    from kshot_paper.records import load_records, takes_a_step
 
     keys = strong_key()  # the schedule: every step size, and the learners that take none
     rows = {}
