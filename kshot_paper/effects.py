@@ -10,6 +10,10 @@ reduced to one number per seed first.
   context-only baseline's (``adaptation=none``); Welch's t interval over the two groups of
   seeds, and the exact permutation test's two-sided p over every split of the seeds.
 
+The intervals are scipy's, not rliable's stratified bootstrap: rliable 1.2.0 (its newest
+release) needs ``arch<8``, and arch 7.2 does not import with the lock's pandas 3.1; and with 2–3
+seeds per benchmark a bootstrap over seeds resamples from very few values.
+
 An interval that holds 0 says the data cannot tell the step from no step. Runs at another step
 size than their preset's now (kept from before a preset changed) are never pooled with the
 preset's: they get rows of their own.
