@@ -38,6 +38,46 @@ def pearl_curve(benchmark: str, path: str | Path = PEARL_CSV) -> pd.DataFrame:
             .sort_values("env_steps").reset_index(drop=True))
 
 
+#: the training logs behind PEARL's Figure 3 (Rakelly et al., 2019): PEARL's 5 seeds and the
+#: MAML, ProMP and RL² runs it compares with (provenance in the anchors' README)
+PEARL_LOGS = Path(__file__).with_name("data") / "pearl_paper_logs.csv"
+#: the published baselines of those logs, by their ``method`` column, as figures name them
+BASELINES = {"maml": "MAML-TRPO", "promp": "ProMP", "rl2": "RL²"}
+
+
+def _paper_logs(benchmark: str, method: str, path: str | Path) -> pd.DataFrame:
+    df = pd.read_csv(path)
+    known = sorted(df.benchmark.unique())
+    if benchmark not in known:
+        raise ValueError(f"benchmark={benchmark!r} has no PEARL logs; choose one of {known}")
+    return df[(df.method == method) & (df.benchmark == benchmark)]
+
+
+def pearl_logs_band(benchmark: str, top: float = 100_000, points: int = 40,
+                    path: str | Path = PEARL_LOGS):
+    """PEARL's own runs on ``benchmark`` (5 seeds), each interpolated on ``points`` env steps
+    from its first logged evaluation to ``top``: ``(grid, mean, std, n)``, the std over seeds
+    with ddof 1."""
+    logs = _paper_logs(benchmark, "pearl", path)
+    grid = np.linspace(logs.env_steps.min(), top, points)
+    runs = [np.interp(grid, g.sort_values("env_steps").env_steps,
+                      g.sort_values("env_steps")["return"]) for _, g in logs.groupby("run")]
+    return grid, np.mean(runs, 0), np.std(runs, 0, ddof=1), len(runs)
+
+
+def baseline_finals(benchmark: str, path: str | Path = PEARL_LOGS) -> pd.DataFrame:
+    """MAML, ProMP and RL²'s final returns on ``benchmark``: one row per method with its
+    figure name, the mean over its runs of each run's last logged return, n, and the env steps
+    its runs had taken by then."""
+    rows = []
+    for method, name in BASELINES.items():
+        logs = _paper_logs(benchmark, method, path)
+        last = logs.sort_values("env_steps").groupby("run").tail(1)
+        rows.append({"method": method, "name": name, "final": float(last["return"].mean()),
+                     "n": len(last), "env_steps": int(last.env_steps.max())})
+    return pd.DataFrame(rows)
+
+
 def at_steps(steps, values, budget: float) -> float:
     """Linear interpolation of a logged curve at ``budget`` env steps; NaN outside its range
     (a curve is never extrapolated)."""

@@ -31,6 +31,7 @@ import numpy as np
 from sacred import Experiment
 from sacred.observers import FileStorageObserver
 
+from kshot_paper.budgets import PEARL_LOGS, pearl_logs_band
 from kshot_paper.envs.tasks import make_env, meta_split
 from kshot_paper.rules import ADAPTATIONS
 
@@ -227,7 +228,6 @@ def run_references(benchmark: str, seeds, algo: str = "sac", store: Path | None 
 
 # -- the probe ladder: its table and figure, from the records ---------------------------------
 
-PEARL_LOGS = Path(__file__).with_name("data") / "pearl_paper_logs.csv"
 LADDER_BUDGETS = (50_000, 100_000, 200_000)
 #: config keys that say where and how a run ran, not what it learned with
 _NOT_LEARNING = {"seed", "max_env_steps", "n_iterations", "progress", "checkpoint_dir",
@@ -446,7 +446,6 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
     the legend), the reference dashed, PEARL's own 5-seed mean ± std as a grey band, over the
     first 100 k env steps."""
     import matplotlib.pyplot as plt
-    import pandas as pd
 
     from kshot_paper.config import resolved_config
     from kshot_paper.plots import save
@@ -454,7 +453,6 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
 
     fig, axes = plt.subplots(1, len(benchmarks), figsize=(7.6 * len(benchmarks), 5.2),
                              squeeze=False)
-    logs = pd.read_csv(PEARL_LOGS)
     for ax, bench in zip(axes[0], benchmarks, strict=True):
         base = resolved_config([bench, "long", "oracle"])
         recs = [r for r in load_records(Path(long_records) / bench, method="oracle")]
@@ -477,13 +475,9 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
                     label=textwrap.fill(f"{rung_label(key)} (n = {len(groups[key])})", 64))
             if len(groups[key]) > 1:
                 ax.fill_between(x[keep], lo[keep], hi[keep], color=colour, alpha=0.12)
-        pearl = logs[(logs.method == "pearl") & (logs.benchmark == bench)]
-        grid = np.linspace(pearl.env_steps.min(), 100_000, 40)
-        runs = [np.interp(grid, g.sort_values("env_steps").env_steps,
-                          g.sort_values("env_steps")["return"]) for _, g in pearl.groupby("run")]
-        m, sd = np.mean(runs, 0), np.std(runs, 0, ddof=1)
+        grid, m, sd, n = pearl_logs_band(bench, path=PEARL_LOGS)
         ax.plot(grid, m, color="grey", lw=2, label=f"PEARL's own logs, infers the task "
-                f"(mean ± std, n = {len(runs)})")
+                f"(mean ± std, n = {n})")
         ax.fill_between(grid, m - sd, m + sd, color="grey", alpha=0.2)
         ax.set_title(f"{bench}: learners told the task")
         ax.set_xlabel("environment steps")

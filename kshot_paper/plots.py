@@ -5,8 +5,9 @@
 * :func:`fig3_nav2d_exploration` — Fig. 3: the K trial trajectories and the test trajectory on
   held-out tasks, the four goals (the task's highlighted), the zero-reward area, the quadrants.
 * :func:`fig4_benchmark` — one panel of Fig. 4 for a MuJoCo benchmark (quick preset).
-* :func:`fig4_long` — Fig. 4 at 500 k env steps: a panel per MuJoCo benchmark, PEARL's curve
-  dashed beside the methods.
+* :func:`fig4_long` — Fig. 4 at 500 k env steps: a panel per MuJoCo benchmark, PEARL's own
+  5 seeds as a band, its reimplementation dashed, MAML, ProMP and RL²'s finals as lines and
+  the target as a star, beside the methods.
 * :func:`adaptation_effect_figure` — not in the paper: the two effects of the adaptation step
   with their 95 % intervals (:mod:`kshot_paper.effects`).
 * :func:`critic_check_figure` — not in the paper: Q against the return earned, per seed.
@@ -16,6 +17,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -213,19 +215,49 @@ def fig4_benchmark(records: list[Record], benchmark: str):
     return fig
 
 
-PEARL_CAPTION = ("PEARL (dashed): a reimplementation's single seed; its return is the mean of 5 "
-                 "episodes after 2 exploration episodes (ant-dir: two random directions).")
+PEARL_CAPTION = ("PEARL's own logs: the 5 runs behind PEARL's Fig. 3 (Rakelly et al., 2019), "
+                 "mean ± std; MAML-TRPO, ProMP, RL²: their final returns in the same archive, "
+                 "after the env steps their labels give. PEARL (dashed): a reimplementation's "
+                 "single seed; its return is the mean of 5 episodes after 2 exploration episodes "
+                 "(ant-dir: two random directions). ★: the target, PEARL's 5-seed mean at the "
+                 "last budget.")
+#: colours of the published baselines' lines, apart from the methods'
+BASELINE_COLOURS = {"maml": "tab:brown", "promp": "tab:olive", "rl2": "tab:cyan"}
+
+
+def _minus(x: float) -> str:
+    return f"{x:.0f}".replace("-", "−")
+
+
+def _references(ax, bench: str, budget: float) -> None:
+    """PEARL's own 5 seeds (mean and band) up to ``budget`` env steps, the reimplementation's
+    seed (thin, dashed), the published baselines' finals as horizontal lines and the target
+    (PEARL's mean at ``budget``) as a star."""
+    from kshot_paper.budgets import PEARL_LABEL, baseline_finals, pearl_curve, pearl_logs_band
+
+    grid, mean, sd, n = pearl_logs_band(bench, budget, points=60)
+    ax.plot(grid, mean, color="grey", lw=2.2, label=f"PEARL's own logs (mean ± std, n = {n})")
+    ax.fill_between(grid, mean - sd, mean + sd, color="grey", alpha=0.18, lw=0)
+    x35f = pearl_curve(bench)
+    x35f = x35f[x35f.env_steps <= budget * 1.02]
+    ax.plot(x35f.env_steps, x35f.eval_return, "k--", lw=0.8, label=PEARL_LABEL)
+    for row in baseline_finals(bench).itertuples():
+        ax.axhline(row.final, color=BASELINE_COLOURS[row.method], ls="-.", lw=1.1,
+                   label=f"{row.name} final after {row.env_steps / 1e6:.0f} M env steps "
+                         f"(n = {row.n}): {_minus(row.final)}")
+    ax.plot([grid[-1]], [mean[-1]], marker="*", ms=13, color="black", ls="none",
+            label=f"target: PEARL at {grid[-1] / 1000:.0f} k ({_minus(mean[-1])})")
 
 
 def fig4_long(records_by_benchmark: dict[str, list[Record]]):
-    """One panel per MuJoCo benchmark: every method's test-phase return (mean ± std band over
-    seeds), the method's unadapted θ from the same context (dotted; its runs at the preset's
-    step size where there are any, else those at one other step size) and PEARL (dashed)."""
-    from kshot_paper.budgets import PEARL_LABEL, pearl_curve
-
+    """One panel per MuJoCo benchmark at the preset's budget: every method's test-phase return
+    (mean ± std band over seeds), the method's unadapted θ from the same context (dotted; its
+    runs at the preset's step size where there are any, else those at one other step size),
+    and the references (:func:`_references`: PEARL's own logs, its reimplementation, the
+    published baselines' finals, the target)."""
     sns.set_theme(style="whitegrid")
     benches = [b for b in ("cheetah_dir", "cheetah_vel", "ant_dir") if b in records_by_benchmark]
-    fig, axes = plt.subplots(1, max(len(benches), 1), figsize=(5.4 * max(len(benches), 1), 6.6),
+    fig, axes = plt.subplots(1, max(len(benches), 1), figsize=(5.4 * max(len(benches), 1), 7.4),
                              squeeze=False)
     for ax, bench in zip(axes[0], benches, strict=False):
         records = records_by_benchmark[bench]
@@ -243,15 +275,16 @@ def fig4_long(records_by_benchmark: dict[str, list[Record]]):
                     color=METHOD_COLOURS[METHOD_LABELS[("kshot", "reparam")]],
                     label="K-shot" + ("" if beta is None else f", β = {beta:g}")
                     + f": θ before the step (mean, n = {un.run_id.nunique()})")
-        pearl = pearl_curve(bench)
-        top = max(r.info.get("env_steps", 0) for r in records)
-        pearl = pearl[pearl.env_steps <= top * 1.02]
-        ax.plot(pearl.env_steps, pearl.eval_return, "k--", lw=1.2, label=PEARL_LABEL)
-        ax.set_title(f"{bench}, long preset (500 k env steps): K={_k(records)} × "
-                     f"H={_h(records)} adaptation steps", fontsize=9)
+        # the preset's budget (a run ends with the iteration that passes it)
+        budget = (records[0].config.get("max_env_steps")
+                  or max(r.info.get("env_steps", 0) for r in records))
+        _references(ax, bench, budget)
+        preset = records[0].config.get("preset")
+        ax.set_title(f"{bench}, {preset} preset ({budget / 1000:.0f} k env steps): "
+                     f"K={_k(records)} × H={_h(records)} adaptation steps", fontsize=9)
         legend_below(ax, fontsize=6.5, ncol=1)
-    fig.text(0.01, 0.005, PEARL_CAPTION, fontsize=8, ha="left")
-    fig.tight_layout()
+    fig.text(0.01, 0.005, textwrap.fill(PEARL_CAPTION, 190), fontsize=7.5, ha="left")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     return fig
 
 

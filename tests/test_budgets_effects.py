@@ -140,12 +140,48 @@ def test_long_figure_draws_pearl_dashed_and_theta_dotted_per_benchmark(tmp_path)
         labels = {line.get_label(): line for line in ax.get_lines()}
         assert labels[budgets.PEARL_LABEL].get_linestyle() == "--"
         assert labels["K-shot: θ before the step (mean, n = 1)"].get_linestyle() == ":"
-        # one seed: its mean line with n in the label, its thin line, and no band
-        assert "K-shot (reparam, eq. 17) (n = 1)" in labels and not ax.collections
+        # one seed: its mean line with n in the label, its thin line, and no band (the one
+        # band is PEARL's own 5 seeds)
+        assert "K-shot (reparam, eq. 17) (n = 1)" in labels and len(ax.collections) == 1
         assert max(labels[budgets.PEARL_LABEL].get_xdata()) <= steps[-1] * 1.02
+        bench = ax.get_title().split(",")[0]
+        grid, mean, _, n = budgets.pearl_logs_band(bench, steps[-1], points=60)
+        own = labels[f"PEARL's own logs (mean ± std, n = {n})"]
+        assert list(own.get_xdata()) == list(grid) and max(grid) == steps[-1]
+        (star,) = [ln for ln in ax.get_lines() if ln.get_marker() == "*"]
+        assert (star.get_xdata()[0], star.get_ydata()[0]) == (steps[-1], mean[-1])
+        for row in budgets.baseline_finals(bench).itertuples():
+            (line,) = [ln for ln in ax.get_lines() if ln.get_label().startswith(row.name)]
+            assert list(line.get_ydata()) == [row.final, row.final]
+            assert f"after {row.env_steps / 1e6:.0f} M env steps (n = {row.n})" in \
+                line.get_label()
     effs = pd.concat([effects.adaptation_effects(v) for v in recs.values()])
     paths = plots.save(plots.adaptation_effect_figure(effs), "effects", tmp_path)
     assert all(p.stat().st_size > 0 for p in paths)
+
+
+def test_the_published_baselines_finals_and_pearls_band_reduce_each_run_as_said(tmp_path):
+    """On constructed logs: a baseline's final is the mean over runs of each run's last
+    logged return (whatever the order of the rows), PEARL's band the mean and the ddof-1 std
+    over runs of each run interpolated on the grid."""
+    rows = [("maml", "cheetah_dir", "a", 20, 3.0), ("maml", "cheetah_dir", "a", 10, 100.0),
+            ("maml", "cheetah_dir", "b", 30, 5.0), ("promp", "cheetah_dir", "c", 7, -2.0),
+            ("rl2", "cheetah_dir", "d", 9, 1.0),
+            ("pearl", "cheetah_dir", "p1", 0, 0.0), ("pearl", "cheetah_dir", "p1", 10, 10.0),
+            ("pearl", "cheetah_dir", "p2", 0, 2.0), ("pearl", "cheetah_dir", "p2", 10, 4.0)]
+    path = tmp_path / "logs.csv"
+    pd.DataFrame(rows, columns=["method", "benchmark", "run", "env_steps", "return"]).to_csv(
+        path, index=False)
+    finals = budgets.baseline_finals("cheetah_dir", path=path).set_index("method")
+    assert finals.loc["maml", "final"] == pytest.approx(4.0)  # runs a (3.0) and b (5.0)
+    assert (finals.loc["maml", "n"], finals.loc["maml", "env_steps"]) == (2, 30)
+    assert finals.loc["promp", "final"] == -2.0 and finals.loc["rl2", "name"] == "RL²"
+    grid, mean, sd, n = budgets.pearl_logs_band("cheetah_dir", top=5, points=2, path=path)
+    assert list(grid) == [0.0, 5.0] and n == 2
+    assert list(mean) == pytest.approx([1.0, 4.0])  # (0 + 2) / 2, (5 + 3) / 2
+    assert list(sd) == pytest.approx([np.sqrt(2), np.sqrt(2)])
+    with pytest.raises(ValueError, match="nav2d.*has no PEARL logs"):
+        budgets.baseline_finals("nav2d", path=path)
 
 
 def test_the_effects_figure_says_when_one_side_has_a_single_seed_instead_of_printing_nan():
