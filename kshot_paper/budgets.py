@@ -1,10 +1,16 @@
-"""Returns at fixed env-step budgets, beside PEARL's published curve (the long preset's tables).
+"""Returns at fixed env-step budgets, beside the published references (the long preset's tables).
 
-PEARL reference: TensorBoard logs of a PEARL reimplementation (repository ``x35f/meta_rl``, one
-seed per benchmark), tag ``performance/eval_return`` against ``tot_env_steps``, shipped as
-``kshot_paper/data/pearl_x35f.csv`` (provenance in ``docs/pearl_reference.md``). Its metric is
-the mean of 5 episodes after 2 exploration episodes, not one test episode after K trials, and
-its ant-dir draws two random directions, so the comparison is one in kind.
+References, shipped in ``kshot_paper/data/`` (provenance in ``docs/pearl_reference.md``):
+
+- ``pearl_paper_logs.csv``: the training logs behind PEARL's Figure 3 (Rakelly et al., 2019),
+  PEARL's 5 seeds (:func:`pearl_logs_at`, :func:`pearl_logs_band`) and the MAML-TRPO, ProMP and
+  RL² runs it compares with (:func:`baseline_finals`); the README's table and the paper's
+  claim (:func:`claim`) are read against these.
+- ``pearl_x35f.csv``: TensorBoard logs of a PEARL reimplementation (repository
+  ``x35f/meta_rl``, one seed per benchmark), tag ``performance/eval_return`` against
+  ``tot_env_steps``, drawn thin in the figure (:func:`pearl_curve`). Its metric is the mean of
+  5 episodes after 2 exploration episodes, not one test episode after K trials, and its ant-dir
+  draws two random directions, so the comparison is one in kind.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ def pearl_curve(benchmark: str, path: str | Path = PEARL_CSV) -> pd.DataFrame:
 #: MAML, ProMP and RL² runs it compares with (provenance in the anchors' README)
 PEARL_LOGS = Path(__file__).with_name("data") / "pearl_paper_logs.csv"
 #: the published baselines of those logs, by their ``method`` column, as figures name them
-BASELINES = {"maml": "MAML-TRPO", "promp": "ProMP", "rl2": "RL²"}
+BASELINES = {"maml": "MAML", "promp": "ProMP", "rl2": "RL²"}  # MAML: its TRPO variant
 
 
 def _paper_logs(benchmark: str, method: str, path: str | Path) -> pd.DataFrame:
@@ -173,10 +179,50 @@ def readme_rows(benchmark: str, records: list[Record], budgets=BUDGETS) -> list[
                                          for r in recs])) if adapts else "")
         rows.append(cells)
     if rows:
-        pearl = [pearl_at(benchmark, b) for b in budgets]
-        rows.append([benchmark, "PEARL", *(f"{p:.0f}" if np.isfinite(p) else "—"
-                                            for p in pearl), ""])
+        rows.append([benchmark, "PEARL ×5",
+                     *(_mean_std(pearl_logs_at(benchmark, b)) for b in budgets), ""])
+        finals = baseline_finals(benchmark)
+        rows.append([benchmark, ", ".join(f"{r.name} {_minus(r.final)}" for r in
+                                          finals.itertuples())
+                     + " (finals at " + ", ".join(f"{r.env_steps / 1e6:.0f} M"
+                                                  for r in finals.itertuples()) + ")",
+                     *([""] * len(budgets)), ""])
     return rows
+
+
+def _minus(x: float) -> str:
+    return f"{x:.0f}".replace("-", "−")
+
+
+def pearl_logs_at(benchmark: str, budget: float, path: str | Path = PEARL_LOGS) -> np.ndarray:
+    """Each of PEARL's own runs at ``budget`` env steps (interpolated; NaN before its first
+    logged evaluation or after its last)."""
+    logs = _paper_logs(benchmark, "pearl", path)
+    return np.array([at_steps(g.sort_values("env_steps").env_steps,
+                              g.sort_values("env_steps")["return"], budget)
+                     for _, g in logs.groupby("run")])
+
+
+def claim(benchmark: str, records: list[Record], budget: int = BUDGETS[-1]) -> str:
+    """Whether the paper's Fig. 4 claim holds on ``benchmark``: the method (eq. 17 at its
+    preset's step size, mean over seeds at ``budget``) against MAML-TRPO's and ProMP's final
+    returns, by how much, and at what fraction of their env steps."""
+    method = [r for r in unique_configs(records) if _method_key(r.config) == ("kshot", "reparam")
+              and off_preset_step_size(r.config) is None]
+    values = np.array([_at(r, "test/return", budget) for r in method])
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return f"{benchmark}: no K-shot record reaches {budget // 1000} k env steps"
+    mean = float(values.mean())
+    finals = baseline_finals(benchmark).set_index("method").loc[["maml", "promp"]]
+    above = [name for name, f in zip(finals.name, finals.final, strict=True) if mean > f]
+    verdict = ("above both" if len(above) == 2 else "below both" if not above
+               else f"above {above[0]} only")
+    gaps = ", ".join(f"{mean - f:+.0f}".replace("-", "−") for f in finals.final)
+    steps = finals.env_steps.min()
+    return (f"{benchmark}: K-shot {_minus(mean)} (n = {len(values)}), MAML "
+            f"{_minus(finals.final.iloc[0])}, ProMP {_minus(finals.final.iloc[1])}: "
+            f"{verdict} ({gaps}) at 1/{steps / budget:.0f} of their env steps")
 
 
 def _at(rec: Record, metric: str, budget: float) -> float:
@@ -191,13 +237,19 @@ def readme_table(root: str | Path = "records/long", benchmarks=LONG_BENCHMARKS,
     head = ["benchmark", "method", *(f"{b // 1000} k" for b in budgets),
             f"θ (no step), {budgets[-1] // 1000} k"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+    claims = []
     for bench in benchmarks:
-        for i, cells in enumerate(readme_rows(bench, load_records(Path(root) / bench), budgets)):
+        records = load_records(Path(root) / bench)
+        if records:
+            claims.append(claim(bench, records, budgets[-1]))
+        for i, cells in enumerate(readme_rows(bench, records, budgets)):
             name = cells[0] if i == 0 else ""  # a benchmark is named on its first row only
             numbers = [c.replace("-", "−") for c in cells[2:]]  # typographic minus, as the prose
-            lines.append(("| " + " | ".join([name, cells[1], *numbers]) + " |")
-                         .replace("|  |", "| |"))
-    return "\n".join(lines)
+            line = "| " + " | ".join([name, cells[1], *numbers]) + " |"
+            while "|  |" in line:  # an empty cell as the other tables write it
+                line = line.replace("|  |", "| |")
+            lines.append(line)
+    return "\n".join(lines) + "\n\n" + "\n".join(f"- {c}." for c in claims)
 
 
 def main(argv: list[str] | None = None) -> int:

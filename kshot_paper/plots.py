@@ -216,7 +216,7 @@ def fig4_benchmark(records: list[Record], benchmark: str):
 
 
 PEARL_CAPTION = ("PEARL's own logs: the 5 runs behind PEARL's Fig. 3 (Rakelly et al., 2019), "
-                 "mean ± std; MAML-TRPO, ProMP, RL²: their final returns in the same archive, "
+                 "mean ± std; MAML (TRPO), ProMP, RL²: their final returns in the same archive, "
                  "after the env steps their labels give. PEARL (dashed): a reimplementation's "
                  "single seed; its return is the mean of 5 episodes after 2 exploration episodes "
                  "(ant-dir: two random directions). ★: the target, PEARL's 5-seed mean at the "

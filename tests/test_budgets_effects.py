@@ -274,13 +274,27 @@ def test_readme_rows_keep_step_sizes_apart_and_give_theta_only_where_a_step_is_t
     rows = budgets.readme_rows("cheetah_dir", recs)
     assert [r[1] for r in rows] == [f"K-shot (eq. 17), β = {now:g} ×2",
                                     "K-shot (eq. 17), β = 0.1 (off preset)",
-                                    "context only", "random", "PEARL"]
+                                    "context only", "random", "PEARL ×5",
+                                    "MAML 343, ProMP 505, RL² 974 (finals at 320 M, 320 M, 40 M)"]
     # 100 k: 80 and 160 -> 120 ± 57; 500 k: 400 and 800; θ at 500 k: 300 and 500
     assert rows[0][2:] == ["120 ± 57", "360 ± 170", "600 ± 283", "400 ± 141"]
     assert rows[1][2:] == ["20", "60", "100", "90"]  # never pooled with the preset's β
     assert rows[2][-1] == rows[3][-1] == ""  # no step, so no θ column
-    assert rows[4][2:] == ["601", "897", "1077", ""]
+    own = [budgets.pearl_logs_at("cheetah_dir", b) for b in budgets.BUDGETS]
+    assert rows[4][2:] == [f"{v.mean():.0f} ± {v.std(ddof=1):.0f}" for v in own] + [""]
+    assert [len(v) for v in own] == [5, 5, 5]
+    assert rows[5][2:] == ["", "", "", ""]
     assert budgets.readme_rows("ant_dir", []) == []
+    # the paper's claim: the method's seed mean at 500 k against MAML's 343 and ProMP's 505
+    assert budgets.claim("cheetah_dir", recs) == (
+        "cheetah_dir: K-shot 600 (n = 2), MAML 343, ProMP 505: above both (+257, +95) at "
+        "1/641 of their env steps")
+    low = [run("kshot", "reparam", 3, [0.0, 200.0, 400.0], beta=now)]
+    assert "above MAML only (+57, −105)" in budgets.claim("cheetah_dir", low)
+    assert "below both" in budgets.claim("cheetah_dir", [run("kshot", "reparam", 4,
+                                                             [0.0, 1.0, 2.0], beta=now)])
+    assert budgets.claim("cheetah_dir", recs[3:]) == (
+        "cheetah_dir: no K-shot record reaches 500 k env steps")  # off-preset β: not counted
 
 
 def test_the_readme_long_table_is_the_one_the_committed_records_give():
