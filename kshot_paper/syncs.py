@@ -5,7 +5,10 @@ On a GPU every read of a tensor's value by Python (``.item()``, ``bool(t)``, ``f
 what it was given. On the CPU these calls cost nothing, so they go unnoticed; this module
 counts them while the code runs, by wrapping those methods of ``torch.Tensor``, and attributes
 each to the package's line that made it (the innermost frame in ``kshot_paper``, outside this
-module). Command line::
+module). Reads of tensors that live on the host whatever the trainer's device (the sampler's
+buffers, the actions of the host copy of the policy, a replay batch before its transfer) go
+through :func:`host_read`, which refuses a tensor on another device and is not counted: they
+wait for nothing. Command line::
 
     python -m kshot_paper.syncs --benchmark cheetah_dir --preset long   # one iteration
 """
@@ -24,6 +27,21 @@ import torch
 SYNC_METHODS = ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__")
 _PACKAGE = Path(__file__).resolve().parent
 _HERE = Path(__file__).resolve()
+_HOST_READS = [0]  # > 0 while a declared host read runs: not counted
+
+
+def host_read(t: torch.Tensor, how: str = "numpy"):
+    """``t.numpy()`` (or ``t.tolist()``, ``t.item()``: ``how``) of a tensor the caller keeps on
+    the host by construction, on every device: no wait for a device, so :func:`counting_syncs`
+    does not count it. A tensor on another device is refused (a read there would wait), so a
+    declaration that stops holding on a GPU fails there instead of hiding a sync."""
+    if t.device.type != "cpu":
+        raise ValueError(f"host_read of a tensor on {t.device}: it is not on the host")
+    _HOST_READS[0] += 1
+    try:
+        return getattr(t, how)()
+    finally:
+        _HOST_READS[0] -= 1
 
 
 def _site() -> str:
@@ -37,18 +55,52 @@ def _site() -> str:
     return "outside kshot_paper"
 
 
+def to_device(tensors: dict, device: torch.device) -> dict:
+    """``tensors`` (a dict; values other than tensors pass as they are) on ``device``.
+
+    On the CPU the dict itself. Elsewhere the host tensors go in one transfer that does not
+    wait: their bytes packed into one pinned buffer, copied with ``non_blocking``, and cut back
+    into tensors of the same dtypes, shapes and values on the device.
+    """
+    if device.type == "cpu":
+        return tensors
+    return _packed_transfer(tensors, device, pin=True)
+
+
+def _packed_transfer(tensors: dict, device: torch.device, pin: bool) -> dict:
+    """:func:`to_device`'s transfer (``pin``: through pinned memory, the copy not waiting).
+    Packed widest dtype first, so that every tensor's bytes start aligned to its dtype."""
+    keys = sorted((k for k, v in tensors.items() if isinstance(v, torch.Tensor)),
+                  key=lambda k: -tensors[k].element_size())
+    parts = [tensors[k].detach().contiguous().reshape(-1).view(torch.uint8) for k in keys]
+    packed = torch.empty(sum(p.numel() for p in parts), dtype=torch.uint8, pin_memory=pin)
+    torch.cat(parts, out=packed)
+    moved = packed.to(device, non_blocking=pin).split([p.numel() for p in parts])
+    out = dict(tensors)
+    for k, chunk in zip(keys, moved, strict=True):
+        out[k] = chunk.view(tensors[k].dtype).view(tensors[k].shape)
+    return out
+
+
+def to_host(tensors: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Copies of float32 device ``tensors`` on the host, in one transfer (one wait)."""
+    flat = torch.cat([t.detach().reshape(-1) for t in tensors]).cpu()
+    return [v.view(t.shape) for v, t in zip(flat.split([t.numel() for t in tensors]), tensors,
+                                            strict=True)]
+
+
 @contextlib.contextmanager
 def counting_syncs():
     """Within the block, count every :data:`SYNC_METHODS` call on a tensor by call site; yields
     the :class:`collections.Counter`. A call made inside another counted one (``tolist`` on a
-    tensor that itself reads items) counts once."""
+    tensor that itself reads items) counts once, and a :func:`host_read` not at all."""
     counts: Counter = Counter()
     originals = {name: getattr(torch.Tensor, name) for name in SYNC_METHODS}
     depth = [0]
 
     def wrap(name, original):
         def counted(self, *args, **kwargs):
-            if depth[0] == 0:
+            if depth[0] == 0 and _HOST_READS[0] == 0:
                 counts[(name, _site())] += 1
             depth[0] += 1
             try:
@@ -113,5 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the package's module, whose host_read the package calls
+    from kshot_paper.syncs import main as package_main
+
+    sys.exit(package_main())

@@ -1,5 +1,6 @@
 """The host-sync counter: every value read of a tensor counted once, at the package's line."""
 
+import pytest
 import torch
 
 from kshot_paper import syncs
@@ -24,6 +25,33 @@ def test_each_kind_of_value_read_is_counted_once_and_the_methods_are_restored():
                          "__float__": 1, "__int__": 1}
     assert all(site == "outside kshot_paper" for _, site in counts)  # a test is not the package
     assert {name: getattr(torch.Tensor, name) for name in syncs.SYNC_METHODS} == before
+
+
+def test_a_declared_host_read_is_not_counted_and_a_tensor_off_the_host_is_refused():
+    t = torch.arange(3.0)
+    with syncs.counting_syncs() as counts:
+        assert syncs.host_read(t).tolist() == [0.0, 1.0, 2.0]  # the numpy array's tolist
+        assert syncs.host_read(t, "tolist") == [0.0, 1.0, 2.0]
+        assert syncs.host_read(t[1], "item") == 1.0
+    assert sum(counts.values()) == 0
+    with pytest.raises(ValueError, match="not on the host"):
+        syncs.host_read(torch.zeros(2, device="meta"))
+
+
+def test_the_packed_transfer_gives_back_every_tensor_bit_for_bit():
+    """to_device's one transfer (here to the CPU, unpinned: the packing and unpacking it does
+    on the way to a GPU): every dtype, shape and value back, other values passed through."""
+    g = torch.Generator().manual_seed(0)
+    tensors = {"obs": torch.randn(3, 5, 2, generator=g),
+               "mask": torch.rand(3, 5, generator=g) > 0.5, "lengths": torch.tensor([5, 2, 4]),
+               "eps": torch.randn(4, 6, generator=g)[:, :3],
+               "scalar": torch.tensor(1.5), "host": {"kept": 1}}
+    out = syncs._packed_transfer(tensors, torch.device("cpu"), pin=False)
+    assert out["host"] is tensors["host"]
+    for k, v in tensors.items():
+        if isinstance(v, torch.Tensor):
+            assert out[k].dtype == v.dtype and out[k].shape == v.shape and torch.equal(out[k], v)
+    assert syncs.to_device(tensors, torch.device("cpu")) is tensors
 
 
 def test_a_training_iteration_is_counted_at_the_package_lines_that_read_values():
