@@ -556,7 +556,7 @@ def fixed_batch_updates(trainer, state: dict, batch: dict) -> dict[str, torch.Te
     losses.update(trainer.replay_meta_update(batch, trainer.encoder.sequence(*seq).detach()))
     for name, p in trainer.policy.named_parameters():
         out[f"meta grad policy.{name}"] = p.grad.detach().cpu()
-    out.update({k: torch.tensor(v) for k, v in losses.items()})
+    out.update({k: torch.as_tensor(v).detach().cpu() for k, v in losses.items()})
     return out
 
 
@@ -578,7 +578,7 @@ def device_rows(device: str, reference: str = "cpu", benchmark: str = "ant_dir",
         trial, carry = ref.sample_trials(ref.envs, tasks)
         test = ref.run_adapted(ref.envs, ref.adapt(trial, create_graph=False), carry)
         feats = np.stack([ref.envs[0].unwrapped.task_features(t) for t in tasks])
-        ref.replay.add(concat_phases(trial, test), feats)
+        ref.replay.add(concat_phases(trial.on_host(), test.on_host()), feats)
     state = copy.deepcopy(ref.state_dict())
     batch = ref.replay.sample(ref.cfg["batch_sequences"], np.random.default_rng(0))
     other = KShotTrainer(trainer_config(benchmark, compare_preset, device=device))

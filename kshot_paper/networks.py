@@ -21,6 +21,7 @@ import contextlib
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -160,7 +161,7 @@ class ContextEncoder(nn.Module):
         return h, (h.unsqueeze(0), c.unsqueeze(0))
 
     def sequence(self, obs, act, rew, next_obs, lengths: torch.Tensor | None = None,
-                 create_graph: bool = False):
+                 create_graph: bool = False, host_lengths: np.ndarray | None = None):
         """Encode whole sequences: inputs ``[B, T, ·]``; returns contexts ``[B, T + 1, C]``.
 
         ``contexts[:, t]`` encodes transitions ``0..t-1`` (``contexts[:, 0] = 0``). With
@@ -170,15 +171,18 @@ class ContextEncoder(nn.Module):
         padded steps are masked out afterwards. (A packed batch of unequal lengths sends the CPU
         LSTM to a per-step kernel, 30-40x slower forward and backward.) ``create_graph``: the
         caller will differentiate the contexts twice, which cuDNN's LSTM cannot
-        (:func:`lstm_backend`).
+        (:func:`lstm_backend`). ``host_lengths``: the same lengths as a numpy array, which the
+        caller knows on the host; given, the cut and the masking are decided from it, with no
+        read of a device value.
         """
         b, t = obs.shape[:2]
-        t_run = t if lengths is None else min(t, int(lengths.max()))
+        known = lengths if host_lengths is None else host_lengths
+        t_run = t if lengths is None else min(t, int(known.max()))
         x = torch.relu(self.embed(self.transition(obs[:, :t_run], act[:, :t_run],
                                                   rew[:, :t_run], next_obs[:, :t_run])))
         with lstm_backend(create_graph):
             out, _ = self.lstm(x)
-        if lengths is not None and not bool((lengths >= t_run).all()):
+        if lengths is not None and not bool((known >= t_run).all()):
             steps = torch.arange(t_run, device=out.device)
             out = out.masked_fill((steps[None] >= lengths.to(out.device)[:, None])[..., None], 0.0)
         c0 = out.new_zeros(b, 1, self.context_dim)

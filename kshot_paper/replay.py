@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from kshot_paper.sampler import Phase
+from kshot_paper.syncs import host_read
 
 
 def concat_phases(*phases: Phase) -> dict[str, torch.Tensor]:
@@ -61,9 +62,10 @@ class SequenceReplay:
         return self.size
 
     def add(self, seqs: dict[str, torch.Tensor], task_features: np.ndarray) -> None:
-        """Add N sequences (``[N, T, ·]`` with a ``valid`` mask), compacting out invalid slots."""
-        seqs = {k: v.cpu() for k, v in seqs.items()}  # (a no-op for CPU tensors)
-        valid = seqs["valid"].numpy()
+        """Add N sequences (``[N, T, ·]`` with a ``valid`` mask), compacting out invalid slots.
+        The tensors are on the host (the sampler's phases are: the trainer adds those)."""
+        seqs = {k: host_read(v) for k, v in seqs.items()}
+        valid = seqs["valid"]
         for i in range(valid.shape[0]):
             idx = np.flatnonzero(valid[i])
             k, n = self.cursor, len(idx)
@@ -72,7 +74,7 @@ class SequenceReplay:
             for name in self.FIELDS:
                 arr = getattr(self, name)
                 arr[k] = 0
-                arr[k, :n] = seqs[name][i].numpy()[idx]
+                arr[k, :n] = seqs[name][i][idx]
             self.task[k] = task_features[i]
             self.lengths[k] = n
             self.cursor = (k + 1) % self.capacity
@@ -187,6 +189,7 @@ class Transitions:
     boot_obs: torch.Tensor
     not_done: torch.Tensor
 
-    def select(self, mask: torch.Tensor) -> Transitions:
-        """The transitions where ``mask`` is true, gathered into one ``[n, ·]`` batch."""
+    def select(self, mask: torch.Tensor | tuple[torch.Tensor, ...]) -> Transitions:
+        """The transitions where ``mask`` is true (or at the indices of its true entries, as
+        ``mask.nonzero().unbind(1)`` gives them), gathered into one ``[n, ·]`` batch."""
         return Transitions(*(getattr(self, f.name)[mask] for f in fields(self)))

@@ -16,7 +16,7 @@ import torch
 
 from kshot_paper import adaptation as adapt_eqs
 from kshot_paper.replay import Transitions, bootstrap_inputs
-from kshot_paper.trainer_state import check_finite, check_finite_parameters
+from kshot_paper.syncs import host_read, to_device
 
 
 class ReplayUpdates:
@@ -39,8 +39,7 @@ class ReplayUpdates:
         cfg = self.cfg
         n, across = cfg["batch_transitions"], cfg["bootstrap_across_episodes"]
         if self.oracle:
-            win = {k: v.to(self.device) for k, v in
-                   self.replay.sample_transitions(n, self.rngs.np).items()}
+            win = to_device(self.replay.sample_transitions(n, self.rngs.np), self.device)
             boot_obs, not_done = bootstrap_inputs(win, across, cfg["finite_horizon"])
             c = win["task"]
             step = Transitions(win["obs"][:, 0], win["act"][:, 0], win["rew"][:, 0], c, c,
@@ -54,25 +53,23 @@ class ReplayUpdates:
             c_next = ctx_all[:, 1:]
             if self.encoder_target is not None:
                 with torch.no_grad():
-                    c_next = self.encoder_target.sequence(
-                        batch["obs"], batch["act"], batch["rew"], batch["next_obs"],
-                        batch["lengths"])[:, 1:]
+                    c_next = self.encode(self.encoder_target, batch)[:, 1:]
             self._encoded = (batch, ctx_all.detach(), c_next.detach(), boot_obs, not_done)
-        slots = batch["mask"].nonzero()  # [valid, 2]: (sequence, t)
+        slots = batch["host"]["mask"].nonzero()  # [valid, 2]: (sequence, t), on the host
         pick = torch.from_numpy(self.rngs.np.integers(0, slots.shape[0], size=n))
-        b, t = slots[pick.to(slots.device)].unbind(1)
+        b, t = to_device({"slots": slots[pick]}, self.device)["slots"].unbind(1)
         step = Transitions(batch["obs"][b, t], batch["act"][b, t], batch["rew"][b, t],
                            ctx_all[b, t], c_next[b, t], boot_obs[b, t], not_done[b, t])
         return step, batch, ctx_all
 
-    def transition_updates(self, meta: bool, reuse: bool = False) -> dict[str, float]:
+    def transition_updates(self, meta: bool, reuse: bool = False) -> dict[str, torch.Tensor]:
         """One critic step on :meth:`transition_batch` (``reuse``: of the sequences encoded
         last), then (``meta``) one θ step: SAC's own policy step J^SAC on the same states for
         a method that does not adapt (the oracle, context only), the replay meta-update on the
         whole sequences for one that does."""
         step, batch, ctx_all = self.transition_batch(reuse)
-        eps = torch.randn(step.obs.shape[0], self.act_dim,
-                          generator=self.rngs.torch).to(self.device)
+        eps = to_device({"eps": torch.randn(step.obs.shape[0], self.act_dim,
+                                            generator=self.rngs.torch)}, self.device)["eps"]
         update = self.critic_step(step, eps)
         if meta and self.cfg["adaptation"] == "none":
             update.update(self.transition_policy_update(step.obs, step.c_t))
@@ -80,26 +77,28 @@ class ReplayUpdates:
             update.update(self.replay_meta_update(batch, ctx_all))
         return update
 
-    def transition_policy_update(self, obs, ctx) -> dict[str, float]:
+    def transition_policy_update(self, obs, ctx) -> dict[str, torch.Tensor]:
         """SAC's policy step on independent transitions: ascend J^SAC(θ) = mean of
         Q(s, ã) − α log π_θ(ã|s, c) (eq. 6, reparameterized) over them, contexts detached."""
-        eps = torch.randn(obs.shape[0], self.act_dim, generator=self.rngs.torch).to(self.device)
+        eps = to_device({"eps": torch.randn(obs.shape[0], self.act_dim,
+                                            generator=self.rngs.torch)}, self.device)["eps"]
         objective = adapt_eqs.critic_meta_objective(
             self.stacked_theta(1), self.policy, self.q_net, obs[None], ctx.detach()[None],
             eps[None], self.alpha)
         self._ascend_theta(objective, "the policy step (eq. 6)", "objective")
-        return {"loss/meta_replay": -float(objective.detach())}
+        return {"loss/meta_replay": -objective.detach()}
 
     def _ascend_theta(self, objective: torch.Tensor, where: str, name: str) -> None:
-        """One Adam step of θ up ``objective``, refusing a non-finite objective or θ."""
-        check_finite(self._at(where), **{name: objective})
+        """One Adam step of θ up ``objective``, refusing a non-finite objective or θ (at the
+        next flush of the finiteness checks)."""
+        self.checks.values(self._at(where), **{name: objective})
         self.policy_opt.zero_grad(set_to_none=True)
         (-objective).backward()
         self._clip(self.policy.parameters())
         self.policy_opt.step()
-        check_finite_parameters(self._at(where), policy=self.policy)
+        self.checks.parameters(self._at(where), policy=self.policy)
 
-    def replay_meta_update(self, batch, ctx_all, split: bool = True) -> dict[str, float]:
+    def replay_meta_update(self, batch, ctx_all, split: bool = True) -> dict[str, torch.Tensor]:
         """Extra meta-updates from D (an off-policy addition to Algorithm 1, as PEARL trains
         from replay): θ'_i = U(θ, trial part of sequence i) by eq. (17), then the critic outer
         objective on its test part, plus ``explore_weight`` · J^SAC(θ) on the trial part.
@@ -112,7 +111,7 @@ class ReplayUpdates:
         """
         objective, j_meta = self.replay_meta_objective(batch, ctx_all, split)
         self._ascend_theta(objective, "the replay meta-update", "meta_objective")
-        return {"loss/meta_replay": -float(j_meta.detach())}
+        return {"loss/meta_replay": -j_meta.detach()}
 
     def replay_meta_objective(self, batch, ctx_all, split: bool = True, *,
                               adaptation: str | None = None, inner_lr: float | None = None,
@@ -162,10 +161,16 @@ class ReplayUpdates:
         return objective, j_meta
 
     def _trial_length(self, batch) -> int | None:
-        """K·H if every sequence of the batch is complete (trials first, then the test)."""
+        """K·H if every sequence of the batch is complete (trials first, then the test); read
+        from the batch's host tensors when it has them."""
         cut = self.cfg["trials"] * self.cfg["horizon"]
-        if batch["mask"].shape[1] != self.replay.max_len or not bool(batch["mask"].all()):
+        if batch["mask"].shape[1] != self.replay.max_len or not self._all_valid(batch):
             return None
-        if batch["is_test"][:, :cut].any() or not batch["is_test"][:, cut:].all():
-            return None
-        return cut
+        host = batch.get("host")
+        if host is None:
+            is_test = batch["is_test"]
+            split = not bool(is_test[:, :cut].any()) and bool(is_test[:, cut:].all())
+        else:
+            is_test = host_read(host["is_test"])
+            split = not is_test[:, :cut].any() and is_test[:, cut:].all()
+        return cut if split else None

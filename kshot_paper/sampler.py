@@ -17,12 +17,13 @@ remaining slots are marked invalid, so a phase's arrays are ``[N, E·H]`` with a
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import torch
 
 from kshot_paper.networks import ContextEncoder, LSTMState
+from kshot_paper.syncs import host_read, to_device
 
 #: ``act(obs [N, O], context [N, C], eps [N, A]) -> (action, log_prob, pre_tanh)``, each ``[N, ·]``.
 ActFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, ...]]
@@ -54,6 +55,28 @@ class Phase:
     episodes: int
     horizon: int
     infos: list[list[dict]] = field(default_factory=list)  # per task, per valid step (if kept)
+    #: the same phase on the host, when this one's arrays were moved to a device (:meth:`to`)
+    host: Phase | None = field(default=None, repr=False, compare=False)
+
+    def to(self, device: torch.device | str) -> Phase:
+        """This phase with its arrays on ``device`` (itself if they are there), keeping the
+        host phase it came from (:meth:`on_host`): what Python reads of a phase, it reads there,
+        waiting for no device."""
+        device = torch.device(device)
+        if device == self.obs.device:
+            return self
+        arrays = {f.name: getattr(self, f.name) for f in fields(self)
+                  if isinstance(getattr(self, f.name), torch.Tensor)}
+        if self.obs.device.type == "cpu":  # the usual way: from the host, in one transfer
+            arrays = to_device(arrays, device)
+        else:
+            arrays = {k: v.to(device) for k, v in arrays.items()}
+        return replace(self, **arrays, host=self.on_host())
+
+    def on_host(self) -> Phase:
+        """The phase on the host: the one this was moved from, or this one (the sampler's
+        phases are made on the host)."""
+        return self if self.host is None else self.host
 
     @property
     def n_tasks(self) -> int:
@@ -76,8 +99,8 @@ class Phase:
 
     @property
     def n_steps(self) -> int:
-        """Environment steps actually taken."""
-        return int(self.valid.sum())
+        """Environment steps actually taken (counted on the host)."""
+        return int(host_read(self.on_host().valid.sum(), "item"))
 
 
 class ContextSource:
@@ -87,6 +110,8 @@ class ContextSource:
         raise NotImplementedError
 
     def update(self, state, obs, act, rew, next_obs, active) -> tuple[torch.Tensor, object]:
+        """The context after one transition per task; ``active`` (bool ``[N]``) marks the tasks
+        that stepped, ``None`` when all of them did (the sampler knows which on the host)."""
         raise NotImplementedError
 
 
@@ -103,7 +128,7 @@ class EncoderContext(ContextSource):
     @torch.no_grad()
     def update(self, state: LSTMState, obs, act, rew, next_obs, active):
         ctx, new = self.encoder.step(obs, act, rew, next_obs, state)
-        if not bool(active.all()):  # frozen tasks keep their state
+        if active is not None:  # frozen tasks keep their state
             m = active.view(1, -1, 1)
             new = (torch.where(m, new[0], state[0]), torch.where(m, new[1], state[1]))
             ctx = torch.where(active.view(-1, 1), ctx, state[0][0])
@@ -139,6 +164,8 @@ class PhaseSpec:
     ``keep_infos`` keeps each valid step's ``info`` dict. ``device`` (default: the CPU) is where
     the networks live: the environments step on the CPU, each step's observations, rewards and
     active mask are copied to the device and the actions back, and the phase's arrays are on it.
+    (The trainer acts with a host copy of its networks: its phases run on the CPU, and each
+    step's reads of the actions wait for no device.)
     """
 
     episodes: int
@@ -192,9 +219,9 @@ class _Lockstep:
         self.eps = torch.zeros(t_total, n, act_dim, device=dev)
         self.pre_tanh = torch.zeros(t_total, n, act_dim, device=dev)
         self.ctx = torch.zeros(t_total, n, context.shape[-1], device=dev)
-        self.obs_np, self.rew_np = self.obs.numpy(), self.rew.numpy()
-        self.next_np = self.next_obs.numpy()
-        self.valid_np, self.term_np = self.valid.numpy(), self.terminated.numpy()
+        self.obs_np, self.rew_np = host_read(self.obs), host_read(self.rew)
+        self.next_np = host_read(self.next_obs)
+        self.valid_np, self.term_np = host_read(self.valid), host_read(self.terminated)
         self.infos: list[list[dict]] = [[] for _ in range(n)]
         self.active_np = np.ones(n, bool)
         self.active = torch.from_numpy(self.active_np)  # shares memory: follows the updates
@@ -240,7 +267,8 @@ class _Lockstep:
         obs = self.obs_dev
         action, _, pre_tanh = self.act(obs, self.context, eps)
         action = action.to(self.dev)  # (the random reference acts on the CPU)
-        action_np = action.cpu().numpy()
+        # on the host already when the networks are (the trainer's host copy): no wait
+        action_np = host_read(action) if self.dev.type == "cpu" else action.cpu().numpy()
         if not np.isfinite(action_np).all():
             raise NonFiniteActionError(f"non-finite action of the policy at step {j + 1} of "
                                        "the phase")
@@ -250,8 +278,10 @@ class _Lockstep:
         self.valid_np[j] = self.active_np
         moved = self.step_in[j].to(self.dev)  # the step's one upload: s' and r
         next_obs, rew = moved[:, :-1].contiguous(), moved[:, -1].contiguous()
+        # None: every task stepped, which the host knows without reading the mask
+        active = self.active_dev if len(stepping) < self.n else None
         self.context, self.state = self.contexts.update(
-            self.state, obs, action, rew, next_obs, self.active_dev)
+            self.state, obs, action, rew, next_obs, active)
         self.obs_dev = next_obs  # s_{t+1} = s'_t
         if ended:
             self.active_np &= ~self.term_np[j]
@@ -276,15 +306,22 @@ class _Lockstep:
         return ended
 
     def phase(self) -> Phase:
+        """The phase on the device; a phase moved there keeps the host's (:meth:`Phase.to`)."""
         def task_major(x: torch.Tensor) -> torch.Tensor:
-            return x.transpose(0, 1).contiguous().to(self.dev)
+            return x.transpose(0, 1).contiguous()
 
-        return Phase(
+        host = Phase(
             obs=task_major(self.obs), act=task_major(self.act_buf), rew=task_major(self.rew),
             next_obs=task_major(self.next_obs), eps=task_major(self.eps),
             pre_tanh=task_major(self.pre_tanh), context=task_major(self.ctx),
             valid=task_major(self.valid), terminated=task_major(self.terminated),
             episodes=self.spec.episodes, horizon=self.spec.horizon, infos=self.infos)
+        if self.dev.type == "cpu":
+            return host
+        # the arrays the networks wrote are on the device: the host phase gets copies
+        on_host = {k: v.cpu() for k, v in (("act", host.act), ("eps", host.eps),
+                                           ("pre_tanh", host.pre_tanh), ("context", host.context))}
+        return replace(host, **on_host).to(self.dev)
 
 
 def uniform_random_actor(low: np.ndarray, high: np.ndarray, rng: torch.Generator) -> ActFn:

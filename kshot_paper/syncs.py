@@ -118,14 +118,19 @@ def counting_syncs():
             setattr(torch.Tensor, name, original)
 
 
-def iteration_syncs(benchmark: str, preset: str, warmup: int = 1, **updates) -> Counter:
+def iteration_syncs(benchmark: str, preset: str, warmup: int = 1, host_copies: bool = True,
+                    **updates) -> Counter:
     """The syncs of one training iteration at ``benchmark`` × ``preset``, after ``warmup``
-    iterations (the first fills the replay buffer, whose updates then run)."""
+    iterations (the first fills the replay buffer, whose updates then run). ``host_copies``:
+    the sampler acts with copies of π and φ refreshed from the trainer's, as on a GPU, so that
+    the transfers of the weights count too (on the CPU the trainer acts with the modules)."""
     from kshot_paper.config import resolved_config
     from kshot_paper.trainer import KShotTrainer
 
     cfg = resolved_config([benchmark, preset], {"progress": False, **updates})
     trainer = KShotTrainer(cfg)
+    if host_copies:
+        trainer.use_host_copies()
     for _ in range(warmup):
         trainer.iterate()
     with counting_syncs() as counts:

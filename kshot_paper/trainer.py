@@ -63,11 +63,13 @@ from kshot_paper.sampler import (
     sample_phase,
     uniform_random_actor,
 )
-from kshot_paper.trainer_state import (
+from kshot_paper.syncs import host_read, to_device, to_host
+from kshot_paper.trainer_state import (  # noqa: F401 (the checks stay importable from here)
     NonFiniteError,
     TrainerState,
     check_finite,
     check_finite_parameters,
+    read_logged,
 )
 
 
@@ -93,26 +95,27 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
         self.alpha_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.alpha_opt.step()
-        check_finite_parameters(self._at("the temperature step"), log_alpha=self.log_alpha)
-        return {"alpha": self.alpha, "entropy": -float(log_probs.detach()[mask].mean())}
+        self.checks.parameters(self._at("the temperature step"), log_alpha=self.log_alpha)
+        return {"alpha": self.alpha, "entropy": -log_probs.detach()[mask].mean()}
 
     def _context_source(self, envs, tasks):
+        """The sampler's contexts, on the host: the true task's features, or φ's host copy."""
         if self.oracle:
             feats = np.stack([envs[0].unwrapped.task_features(t) for t in tasks])
-            return OracleContext(torch.as_tensor(feats, dtype=torch.float32,
-                                                 device=self.device))
-        return EncoderContext(self.encoder)
+            return OracleContext(torch.as_tensor(feats, dtype=torch.float32))
+        return EncoderContext(self.host_encoder)
 
     def _actor(self, params=None, deterministic=False) -> Callable:
-        """μ_θ (``params=None``) or the N adapted policies θ'_i (stacked ``params``)."""
+        """μ_θ (``params=None``) or the N adapted policies θ'_i (stacked ``params``, on the
+        host), acting with the host copy of π."""
         if self.cfg["method"] == "random":
             return uniform_random_actor(self.action_low, self.action_high, self.rngs.torch)
 
         def act(obs, ctx, eps):
             eps = torch.zeros_like(eps) if deterministic else eps
             if params is None:
-                return self.policy(obs, ctx, eps)
-            out = adapt_eqs.batched_policy(self.policy, params, obs[:, None], ctx[:, None],
+                return self.host_policy(obs, ctx, eps)
+            out = adapt_eqs.batched_policy(self.host_policy, params, obs[:, None], ctx[:, None],
                                            eps[:, None])
             return tuple(x[:, 0] for x in out)
 
@@ -129,18 +132,23 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
         return [self.train_tasks[i] for i in idx]
 
     def sample_trials(self, envs, tasks, deterministic=False):
-        """Line 5: K trajectories per task with μ_θ, the context carried across episodes."""
+        """Line 5: K trajectories per task with μ_θ, the context carried across episodes.
+
+        The pending finiteness checks first (no NaN reaches an environment); the sampler acts
+        on the host, with θ and φ copied there; the phase comes back on the device."""
+        self.checks.flush()
+        self.refresh_host_copies()
         source = self._context_source(envs, tasks)
         context, state = source.initial(len(envs))
         spec = PhaseSpec(self.cfg["trials"], self.cfg["horizon"],
                          self._seeds(self.cfg["trials"], len(envs)), self._noise, tasks,
-                         clock=self._clock(0), device=self.device)
+                         clock=self._clock(0))
         try:
             phase, state, context = sample_phase(
                 envs, self._actor(deterministic=deterministic), source, state, context, spec)
         except NonFiniteActionError as err:
             raise NonFiniteError(f"{err} in {self._at('the trials of θ')}") from err
-        return phase, (source, state, context)
+        return phase.to(self.device), (source, state, context)
 
     def adapt(self, trial: Phase, create_graph: bool | None = None) -> dict[str, torch.Tensor]:
         """Line 6: θ'_i = U(θ, D̂_i) by eq. (17) (or eq. (12)) on exactly the K·H trial states."""
@@ -154,17 +162,21 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
                                      estimator, first_order),
             adapt_eqs.TrialBuffers(trial.obs, trial.context, noise, trial.valid))
         eq = adapt_eqs.ESTIMATORS[estimator].equation
-        check_finite(self._at(f"the adaptation step θ' (eq. {eq})"),
-                     **{f"θ'[{k}]": v.detach() for k, v in adapted.items()})
+        self.checks.values(self._at(f"the adaptation step θ' (eq. {eq})"),
+                           **{f"θ'[{k}]": v.detach() for k, v in adapted.items()})
         return adapted
 
     def run_adapted(self, envs, params, carry, deterministic=False, seeds=None):
-        """Line 7: one test episode per task with θ'_i, the context continuing from the trials."""
+        """Line 7: one test episode per task with θ'_i, the context continuing from the trials
+        (after the pending finiteness checks; θ'_i copied to the host in one transfer)."""
+        self.checks.flush()
         source, state, context = carry
         seeds = self._seeds(1, len(envs)) if seeds is None else seeds
         detached = {k: v.detach() for k, v in params.items()}
+        if self.host_policy is not self.policy:  # (on a GPU)
+            detached = dict(zip(detached, to_host(list(detached.values())), strict=True))
         spec = PhaseSpec(1, self.cfg["horizon"], seeds, self._noise,
-                         clock=self._clock(self.cfg["trials"]), device=self.device)
+                         clock=self._clock(self.cfg["trials"]))
         try:
             phase, _, _ = sample_phase(envs, self._actor(detached, deterministic), source,
                                        state, context, spec)
@@ -172,7 +184,7 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
             raise NonFiniteError(f"{err} in {self._at('the test episode of θ′')}: the "
                                  f"adaptation step (inner_lr={self.cfg['inner_lr']:g}) took θ "
                                  "where π overflows") from err
-        return phase
+        return phase.to(self.device)
 
     def _clock(self, episodes_done: int) -> tuple[int, int] | None:
         """``sequence_clock``: steps of the task's sequence before this phase, and in all."""
@@ -181,8 +193,9 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
         h = self.cfg["horizon"]
         return episodes_done * h, (self.cfg["trials"] + 1) * h
 
-    def meta_update(self, params, trial: Phase, test: Phase) -> dict[str, float]:
-        """Lines 8 and 12: ∇_θ J^{K-shot}(θ) through θ' (eq. 5), then θ ← θ + β·(task mean)."""
+    def meta_update(self, params, trial: Phase, test: Phase) -> dict[str, torch.Tensor]:
+        """Lines 8 and 12: ∇_θ J^{K-shot}(θ) through θ' (eq. 5), then θ ← θ + β·(task mean).
+        Returns what it logs as 0-d tensors (:meth:`iterate` reads them all at once)."""
         cfg = self.cfg
         if cfg["outer_estimator"] == "critic":
             j_meta = adapt_eqs.critic_meta_objective(
@@ -199,35 +212,36 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
                 self.stacked_theta(trial.n_tasks), self.policy, self.q_net, trial.obs,
                 trial.context, trial.eps, self.alpha, mask=trial.valid)
             objective = objective + cfg["explore_weight"] * j_explore
-        check_finite(self._at("the meta-objective (eq. 5/17)"), meta_objective=objective)
+        self.checks.values(self._at("the meta-objective (eq. 5/17)"), meta_objective=objective)
         self.policy_opt.zero_grad(set_to_none=True)
         (-objective).backward()
         self._clip(self.policy.parameters())
         self.policy_opt.step()
-        check_finite_parameters(self._at("the meta-update (eq. 5/17)"), policy=self.policy)
+        self.checks.parameters(self._at("the meta-update (eq. 5/17)"), policy=self.policy)
         with torch.no_grad():
             _, log_probs, _ = self.policy(trial.obs, trial.context, trial.eps)
         temperature = self.temperature_update(log_probs, trial.valid)
         step = sum(((params[k] - v) ** 2).sum(dim=tuple(range(1, v.dim() + 1)))
                    for k, v in self.policy.named_parameters())
-        return {"loss/meta": -float(j_meta.detach()), "loss/explore": -float(j_explore.detach()),
-                "adapt/step_norm": float(step.detach().sqrt().mean()), **temperature}
+        return {"loss/meta": -j_meta.detach(), "loss/explore": -j_explore.detach(),
+                "adapt/step_norm": step.detach().sqrt().mean(), **temperature}
 
     def replay_batch(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Line 9: whole task sequences from D, contexts recomputed by the current encoder.
 
-        Returns the batch and ``[B, L + 1, C]`` contexts (``[:, t]`` before transition t).
+        Returns the batch and ``[B, L + 1, C]`` contexts (``[:, t]`` before transition t). The
+        batch goes to the device in one transfer and keeps its host tensors as ``batch["host"]``,
+        from which Python reads what it needs to know of the batch (its lengths, its masks).
         """
-        batch = self.replay.sample(self.cfg["batch_sequences"], self.rngs.np)
-        batch = {k: v.to(self.device) for k, v in batch.items()}
+        host = self.replay.sample(self.cfg["batch_sequences"], self.rngs.np)
+        batch = {**to_device(host, self.device), "host": host}
         if self.oracle:
             ctx_all = batch["task"][:, None].expand(-1, batch["mask"].shape[1] + 1, -1)
         else:
-            ctx_all = self.encoder.sequence(batch["obs"], batch["act"], batch["rew"],
-                                            batch["next_obs"], batch["lengths"])
+            ctx_all = self.encode(self.encoder, batch)
         return batch, ctx_all
 
-    def critic_update(self, batch, ctx_all) -> dict[str, float]:
+    def critic_update(self, batch, ctx_all) -> dict[str, torch.Tensor]:
         """Lines 9-10, 13-16: L^Q (eq. 9) for ψ and φ, L^V (eq. 10) for η, soft update of η'.
 
         When some sequence of the batch ended early, Q, V, V̂ and π see its valid transitions
@@ -241,19 +255,20 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
                                               cfg["finite_horizon"])
         if self.encoder_target is not None:  # the target's context from the target φ'
             with torch.no_grad():
-                c_next = self.encoder_target.sequence(batch["obs"], batch["act"], batch["rew"],
-                                                      batch["next_obs"], batch["lengths"])[:, 1:]
+                c_next = self.encode(self.encoder_target, batch)[:, 1:]
         eps = self._batch_noise(batch)
         step = Transitions(batch["obs"], batch["act"], batch["rew"], c_t, c_next, boot_obs,
                            not_done)
-        if not bool(mask.all()):
-            step, eps, mask = step.select(mask), eps[mask], None
+        if not self._all_valid(batch):
+            where = self._valid_slots(batch)
+            step, eps, mask = step.select(where), eps[where], None
         return self.critic_step(step, eps, mask)
 
     def critic_step(self, step: Transitions, eps: torch.Tensor,
-                    mask: torch.Tensor | None = None) -> dict[str, float]:
+                    mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """One step of L^Q (eq. 9) for ψ and φ and L^V (eq. 10) for η, then η' (line 16), on
-        transitions of any leading shape (``mask``: which of them count; None: all)."""
+        transitions of any leading shape (``mask``: which of them count; None: all). Returns
+        the two losses as detached 0-d tensors, which :meth:`iterate` reads once an iteration."""
         cfg = self.cfg
         obs, act, rew, c_t = step.obs, step.act, step.rew, step.c_t
         c_next, boot_obs, not_done = step.c_next, step.boot_obs, step.not_done
@@ -268,7 +283,8 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
             q_new = self.q_net(obs, new_act, c_det)
         v_pred = self.v_net(obs, c_det)
         loss_v = objectives.value_loss(v_pred, q_new, log_prob, self.alpha, mask=mask)
-        check_finite(self._at("the critic update (eqs. 9-10)"), loss_q=loss_q, loss_v=loss_v)
+        self.checks.values(self._at("the critic update (eqs. 9-10)"), loss_q=loss_q,
+                           loss_v=loss_v)
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
         (loss_q + loss_v).backward()
@@ -276,12 +292,12 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
                     *self.encoder.parameters()])
         self.critic_opt.step()
         self.encoder_opt.step()
-        check_finite_parameters(self._at("the critic update (eqs. 9-10)"), q_net=self.q_net,
-                                v_net=self.v_net, encoder=self.encoder)
+        self.checks.parameters(self._at("the critic update (eqs. 9-10)"), q_net=self.q_net,
+                               v_net=self.v_net, encoder=self.encoder)
         soft_update(self.v_target, self.v_net, cfg["delta"])
         if self.encoder_target is not None:
             soft_update(self.encoder_target, self.encoder, cfg["delta"])
-        return {"loss/q": float(loss_q.detach()), "loss/v": float(loss_v.detach())}
+        return {"loss/q": loss_q.detach(), "loss/v": loss_v.detach()}
 
     def _clip(self, params) -> None:
         if self.cfg["max_grad_norm"] > 0:
@@ -298,16 +314,15 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
         params = self.adapt(trial)
         test = self.run_adapted(self.envs, params, carry)
         feats = np.stack([self.envs[0].unwrapped.task_features(t) for t in tasks])
-        seqs = concat_phases(trial, test)
-        self.replay.add(seqs, feats)
+        host_seqs = concat_phases(trial.on_host(), test.on_host())  # the sampler's, on the host
+        self.replay.add(host_seqs, feats)
         self.env_steps += trial.n_steps + test.n_steps
-        metrics: dict[str, float] = {"train/test_return": float(test.episode_returns().mean())}
-        for k, r in enumerate(trial.episode_returns().mean(0).tolist(), start=1):
-            metrics[f"train/trial_return_{k}"] = r
+        metrics = {"train/test_return": _mean_return(test),
+                   **_trial_returns(trial, "train/trial_return_")}
         if cfg["method"] != "random":
-            metrics.update(self.critic_check(params, trial, test, seqs))
-            metrics.update(self.meta_update(params, trial, test))
-            losses: dict[str, list[float]] = {}
+            metrics.update(self.critic_check(params, trial, test,
+                                             to_device(host_seqs, self.device)))
+            logged = {k: [v] for k, v in self.meta_update(params, trial, test).items()}
             for u in range(cfg["critic_updates"]):
                 self.stage = (f"iteration {self.iteration + 1}, critic update {u + 1} of "
                               f"{cfg['critic_updates']}")
@@ -320,8 +335,9 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
                     if meta:
                         update.update(self.replay_meta_update(batch, ctx_all))
                 for key, value in update.items():
-                    losses.setdefault(key, []).append(value)
-            metrics.update({key: float(np.mean(v)) for key, v in losses.items()})
+                    logged.setdefault(key, []).append(value)
+            metrics.update({key: float(np.mean(v)) for key, v in read_logged(logged).items()})
+        self.checks.flush()
         self.iteration += 1
         return metrics
 
@@ -342,10 +358,10 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
         det = cfg["eval_deterministic"]
         test = self.run_adapted(self.eval_envs, params, carry, det, seeds)
         test_un = self.run_adapted(self.eval_envs, self.stacked_theta(n), carry, det, seeds)
-        metrics = {"test/return": float(test.episode_returns().mean()),
-                   "test/return_unadapted": float(test_un.episode_returns().mean())}
-        for k, r in enumerate(trial.episode_returns().mean(0).tolist(), start=1):
-            metrics[f"trial/return_{k}"] = r
+        metrics = {"test/return": _mean_return(test),
+                   "test/return_unadapted": _mean_return(test_un),
+                   **_trial_returns(trial, "trial/return_")}
+        trial, test, test_un = trial.on_host(), test.on_host(), test_un.on_host()
         trajectories = []
         for i, task in enumerate(tasks):
             trajectories.append({
@@ -357,12 +373,24 @@ class KShotTrainer(TrainerState, ReplayUpdates, CriticCheck):
         return metrics, trajectories
 
 
+def _mean_return(phase: Phase) -> float:
+    """The mean return of a phase's episodes, read on the host."""
+    return host_read(phase.on_host().episode_returns().mean(), "item")
+
+
+def _trial_returns(phase: Phase, prefix: str) -> dict[str, float]:
+    """``<prefix>k``: the mean return of trial episode k over the tasks, read on the host."""
+    means = host_read(phase.on_host().episode_returns().mean(0), "tolist")
+    return {f"{prefix}{k}": r for k, r in enumerate(means, start=1)}
+
+
 def _episode(phase: Phase, task: int, episode: int) -> dict:
-    """One episode of one task as plain lists (observations incl. the last one, rewards)."""
+    """One episode of one task as plain lists (observations incl. the last one, rewards), read
+    from the host phase."""
     sl = slice(episode * phase.horizon, (episode + 1) * phase.horizon)
     valid = phase.valid[task, sl]
     obs = phase.obs[task, sl][valid]
     last = phase.next_obs[task, sl][valid][-1:]
-    return {"obs": torch.cat([obs, last]).tolist(),
-            "rewards": phase.rew[task, sl][valid].tolist(),
-            "return": float(phase.rew[task, sl][valid].sum())}
+    return {"obs": host_read(torch.cat([obs, last]), "tolist"),
+            "rewards": host_read(phase.rew[task, sl][valid], "tolist"),
+            "return": host_read(phase.rew[task, sl][valid].sum(), "item")}

@@ -7,6 +7,12 @@ checkpoint holds). It also draws what the steps need from the random streams (th
 the policies, the reset seeds) and names where the run is for the errors of the finiteness
 checks (:func:`check_finite`, :func:`check_finite_parameters`), which refuse a NaN or an
 infinity the moment it appears.
+
+On a GPU every read of a device value by Python waits for the device, so a run reads as few as
+it can (``python -m kshot_paper.syncs`` counts them): the sampler acts with host copies of π and
+φ (:meth:`TrainerState.refresh_host_copies`, one transfer of the weights), the trainer's own
+finiteness checks are :class:`FiniteChecks`, read at a few flush points, and host data goes to
+the device in one transfer that does not wait (:func:`to_device`).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from kshot_paper.networks import (
 )
 from kshot_paper.replay import SequenceReplay
 from kshot_paper.rules import ConfigError, check_memory, validate_config
+from kshot_paper.syncs import host_read, to_device, to_host
 
 
 class NonFiniteError(FloatingPointError):
@@ -81,14 +88,19 @@ def check_finite(where: str, **values: torch.Tensor) -> None:
             raise NonFiniteError(f"non-finite {name} in {where}")
 
 
+def _named_parameters(parts: dict) -> list[tuple[str, torch.Tensor]]:
+    """``(part.name, tensor)`` of every parameter of ``parts`` (modules, or tensors: ``part.``)."""
+    return [(f"{part}.{n}", p) for part, m in parts.items()
+            for n, p in (m.named_parameters() if isinstance(m, torch.nn.Module) else [("", m)])]
+
+
 def check_finite_parameters(where: str, **parts: torch.nn.Module | torch.Tensor) -> None:
     """``NonFiniteError`` naming the first non-finite parameter of ``parts`` (modules, tensors).
 
     One reduction and one sync for all of them: the float64 sum of a float32 tensor is finite
     exactly when every element is (float32 values cannot overflow it), and so is their total.
     """
-    named = [(f"{part}.{n}", p) for part, m in parts.items()
-             for n, p in (m.named_parameters() if isinstance(m, torch.nn.Module) else [("", m)])]
+    named = _named_parameters(parts)
     with torch.no_grad():
         total = torch.stack([p.sum(dtype=torch.float64) for _, p in named]).sum()
         if bool(torch.isfinite(total)):
@@ -96,6 +108,65 @@ def check_finite_parameters(where: str, **parts: torch.nn.Module | torch.Tensor)
         for name, p in named:
             if not bool(torch.isfinite(p).all()):
                 raise NonFiniteError(f"non-finite parameter {name.rstrip('.')} after {where}")
+
+
+class FiniteChecks:
+    """The trainer's finiteness checks, read at a few flush points instead of one by one.
+
+    :meth:`values` and :meth:`parameters` record, on the device, one flag per checked tensor
+    (the tests of :func:`check_finite` and :func:`check_finite_parameters`) with the message
+    each would raise; :meth:`flush` reads all the flags recorded since the last flush at once
+    and raises the :class:`NonFiniteError` of the first failing check, with the message it
+    would have raised on the spot. The trainer flushes before anything steps an environment
+    with its networks, before a checkpoint's state is taken and at the end of each iteration:
+    a NaN computed on until the flush reaches no environment and no checkpoint, and what runs
+    in between does not branch on values.
+    """
+
+    def __init__(self):
+        self._pending: list[tuple[torch.Tensor, str, str, list[str]]] = []
+
+    def values(self, where: str, **values: torch.Tensor) -> None:
+        """As :func:`check_finite`: ``non-finite <name> in <where>``."""
+        flags = torch.stack([torch.isfinite(v).all() for v in values.values()])
+        self._pending.append((flags, "value", where, list(values)))
+
+    def parameters(self, where: str, **parts: torch.nn.Module | torch.Tensor) -> None:
+        """As :func:`check_finite_parameters`: ``non-finite parameter <name> after <where>``
+        (a parameter's float64 sum is finite exactly when every element is)."""
+        named = _named_parameters(parts)
+        with torch.no_grad():
+            flags = torch.isfinite(torch.stack([p.sum(dtype=torch.float64) for _, p in named]))
+        self._pending.append((flags, "parameter", where, [n for n, _ in named]))
+
+    def flush(self) -> None:
+        """Read every flag recorded since the last flush (one sync); raise for the first that
+        failed."""
+        pending, self._pending = self._pending, []
+        if not pending:
+            return
+        flags = torch.cat([f for f, *_ in pending])
+        if bool(flags.all()):
+            return
+        first = flags.tolist().index(False)
+        for _, kind, where, names in pending:
+            if first < len(names):
+                if kind == "value":
+                    raise NonFiniteError(f"non-finite {names[first]} in {where}")
+                raise NonFiniteError(f"non-finite parameter {names[first].rstrip('.')} after "
+                                     f"{where}")
+            first -= len(names)
+
+
+def read_logged(logged: dict[str, list]) -> dict[str, list]:
+    """``logged`` (per key, the values of an iteration: 0-d tensors on one device, or floats)
+    with every tensor's value read in one sync, as the float ``float(t)`` gives."""
+    tensors = [v for values in logged.values() for v in values if isinstance(v, torch.Tensor)]
+    if not tensors:
+        return logged
+    read = iter(torch.stack([t.reshape(()) for t in tensors]).tolist())
+    return {k: [next(read) if isinstance(v, torch.Tensor) else v for v in values]
+            for k, values in logged.items()}
 
 
 class TrainerState:
@@ -157,10 +228,41 @@ class TrainerState:
         seq_len = (cfg["trials"] + 1) * cfg["horizon"]
         self.replay = SequenceReplay(cfg["replay_capacity"], seq_len, self.obs_dim,
                                      self.act_dim, self.task_dim)
+        # the copies of π and φ the sampler acts with, on the host (on the CPU: the modules)
+        self.host_policy, self.host_encoder = self.policy, self.encoder
+        if dev.type != "cpu":
+            self.use_host_copies()
+        self.checks = FiniteChecks()  # the trainer's finiteness checks, read at the flushes
         self.iteration = 0
         self.env_steps = 0
         self._encoded = None  # the sequences last encoded for transition batches
         self.stage = "before iteration 1"  # where the run is, for the non-finite errors
+
+    def _all_valid(self, batch) -> bool:
+        """Whether every slot of a replay batch is a valid transition (from the host's mask
+        when the batch has one: ``batch["host"]``)."""
+        host = batch.get("host")
+        if host is None:
+            return bool(batch["mask"].all())
+        return host_read(host["mask"].all(), "item")
+
+    def _valid_slots(self, batch):
+        """Where a replay batch's valid transitions are, to gather them: the ``(b, t)`` indices
+        of its mask's true slots, found on the host and moved (a device's boolean mask would be
+        read to find them), or the mask itself for a batch without ``batch["host"]``."""
+        host = batch.get("host")
+        if host is None:
+            return batch["mask"]
+        return tuple(to_device({"slots": host["mask"].nonzero()}, self.device)["slots"].unbind(1))
+
+    @staticmethod
+    def encode(encoder: ContextEncoder, batch) -> torch.Tensor:
+        """``encoder.sequence`` of a replay batch, with its lengths from the host if it has
+        them there (``batch["host"]``): then the LSTM reads no value of the device."""
+        host = batch.get("host")
+        return encoder.sequence(batch["obs"], batch["act"], batch["rew"], batch["next_obs"],
+                                batch["lengths"], host_lengths=None if host is None
+                                else host_read(host["lengths"]))
 
     def _at(self, what: str) -> str:
         return f"{what} ({self.stage})"
@@ -169,9 +271,29 @@ class TrainerState:
         return make_env(self.cfg["benchmark"], horizon=self.cfg["horizon"],
                         disable_env_checker=True, **self.cfg["env_kwargs"])
 
+    def use_host_copies(self) -> None:
+        """Act with copies of π and φ on the host, refreshed by :meth:`refresh_host_copies`:
+        what a run on a GPU does. (On the CPU the sync counter takes this path to count the
+        transfers of the weights a GPU run makes; it computes the same numbers.)"""
+        self.host_policy = copy.deepcopy(self.policy).cpu().requires_grad_(False)
+        self.host_encoder = copy.deepcopy(self.encoder).cpu().requires_grad_(False)
+
+    def refresh_host_copies(self) -> None:
+        """θ and φ into the host copies the sampler acts with: one transfer (none on the CPU,
+        where the copies are the modules)."""
+        if self.host_policy is self.policy:
+            return
+        pairs = [(h, p) for host, module in ((self.host_policy, self.policy),
+                                            (self.host_encoder, self.encoder))
+                 for h, p in zip(host.parameters(), module.parameters(), strict=True)]
+        with torch.no_grad():
+            for (h, _), v in zip(pairs, to_host([p for _, p in pairs]), strict=True):
+                h.copy_(v)
+
     # -- draws from the random streams -------------------------------------------------------
     def _noise(self, n: int) -> torch.Tensor:
-        return torch.randn(n, self.act_dim, generator=self.rngs.torch).to(self.device)
+        """The ε of one step of the sampler, on the host where it acts."""
+        return torch.randn(n, self.act_dim, generator=self.rngs.torch)
 
     def _batch_noise(self, batch) -> torch.Tensor:
         """N(0, I) noise for every slot of a replay batch: drawn for sequences of the replay's
@@ -179,13 +301,16 @@ class TrainerState:
         (:meth:`SequenceReplay.sample`) leaves every draw where it was."""
         b, t, a = batch["act"].shape
         full = torch.randn(b, self.replay.max_len, a, generator=self.rngs.torch)
-        return full[:, :t].to(self.device)
+        return to_device({"eps": full[:, :t]}, self.device)["eps"]
 
     def _seeds(self, episodes: int, n: int) -> np.ndarray:
         return self.rngs.np.integers(0, 2**31 - 1, size=(episodes, n))
 
     # -- checkpoints -------------------------------------------------------------------------
     def state_dict(self) -> dict:
+        """Every part a checkpoint saves (after the pending finiteness checks: a state with a
+        NaN in it is refused by its :class:`NonFiniteError`)."""
+        self.checks.flush()
         return {
             "iteration": self.iteration, "env_steps": self.env_steps,
             "encoder": self.encoder.state_dict(), "policy": self.policy.state_dict(),

@@ -58,6 +58,36 @@ def test_a_training_iteration_is_counted_at_the_package_lines_that_read_values()
     counts = syncs.iteration_syncs("cheetah_dir", "smoke")
     sites = {site for _, site in counts}
     assert sum(counts.values()) > 0
-    assert any(site.startswith("kshot_paper/sampler.py:") for site in sites)
+    assert any(site.startswith("kshot_paper/trainer_state.py:") for site in sites)  # a flush
     assert "outside kshot_paper" not in sites
     assert "| syncs | call | where |" in syncs.report(counts)
+
+
+#: sizes that set no sync of an iteration, cut to keep the test fast: the sampler reads no
+#: device value whatever the horizon, the networks' widths and the evaluation do not enter it
+FAST = {"horizon": 25, "hidden": (32, 32), "context_dim": 16, "embed_dim": 16,
+        "n_eval_tasks": 1}
+BUDGET = 30
+
+
+@pytest.mark.parametrize("benchmark", ["cheetah_dir", "ant_dir"])
+def test_a_long_iteration_reads_at_most_30_device_values(benchmark):
+    """The budget of host syncs an iteration (docs/performance.md, "Host syncs per
+    iteration"), at the long preset's 100 critic updates and 25 replay meta-updates: the
+    sampler acts on the host, the logged losses are read once, the finiteness checks at a few
+    flush points, the LSTM's lengths come from the host."""
+    counts = syncs.iteration_syncs(benchmark, "long", **FAST)
+    assert sum(counts.values()) <= BUDGET, syncs.report(counts)
+
+
+def test_a_strong_iteration_reads_at_most_30_device_values_however_many_its_updates():
+    """The strong preset's structure (transition batches re-encoded every 12th critic step,
+    replay meta-updates) at 24 and at 48 critic updates: the same count, within the budget,
+    so its 1,200 updates read no more."""
+    totals = []
+    for updates in (24, 48):
+        counts = syncs.iteration_syncs("cheetah_dir", "strong", **FAST, critic_updates=updates,
+                                       replay_meta_updates=updates // 12)
+        assert sum(counts.values()) <= BUDGET, syncs.report(counts)
+        totals.append(sum(counts.values()))
+    assert totals[0] == totals[1]

@@ -233,7 +233,9 @@ def test_replay_meta_update_split_equals_masked_path(adaptation):
         # parameters would amplify rounding in gradient entries near zero
         after[split] = ({k: v.grad.clone() for k, v in tr.policy.named_parameters()}, out)
     (g_split, o_split), (g_mask, o_mask) = after[True], after[False]
-    assert o_split["loss/meta_replay"] == pytest.approx(o_mask["loss/meta_replay"], rel=1e-5)
+    # (the logged values come as 0-d tensors, read once an iteration by iterate)
+    assert float(o_split["loss/meta_replay"]) == pytest.approx(float(o_mask["loss/meta_replay"]),
+                                                               rel=1e-5)
     assert max(float(g.abs().max()) for g in g_mask.values()) > 0
     for k in g_mask:
         torch.testing.assert_close(g_split[k], g_mask[k], rtol=1e-4, atol=1e-6)
@@ -246,8 +248,10 @@ def test_replay_meta_update_masks_when_a_sequence_ended_early():
     batch, _ = tr.replay_batch()
     short = {**batch, "mask": batch["mask"].clone()}
     short["mask"][0, -5:] = False
+    short["host"] = {**batch["host"], "mask": short["mask"]}  # (what Python reads of it)
     assert tr._trial_length(short) is None
     moved = {**batch, "is_test": torch.roll(batch["is_test"], 1, dims=1)}
+    moved["host"] = {**batch["host"], "is_test": moved["is_test"]}
     assert tr._trial_length(moved) is None
 
 
@@ -268,7 +272,7 @@ def test_twin_q_critic_loss_is_eq9_for_each_head_and_trains_both():
                        for q in tr.q_net.heads(batch["obs"], batch["act"], c_t))
     before = copy.deepcopy(tr.q_net.state_dict())
     out = tr.critic_update(batch, ctx_all)
-    assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
+    assert float(out["loss/q"]) == pytest.approx(expected, rel=1e-5)
     for head in ("q1", "q2"):
         key = f"{head}.body.0.weight"
         assert not torch.equal(tr.q_net.state_dict()[key], before[key])
@@ -287,7 +291,7 @@ def test_finite_horizon_is_a_boolean_and_reaches_the_critic_target():
         tr = KShotTrainer(_smoke_cfg(finite_horizon=flag))
         tr.iterate()
         batch, ctx_all = tr.replay_batch()
-        losses[flag] = tr.critic_update(batch, ctx_all)["loss/q"]
+        losses[flag] = float(tr.critic_update(batch, ctx_all)["loss/q"])
     assert losses[True] != losses[False]  # same seed, same data: only the last target moved
 
 
@@ -357,7 +361,7 @@ def test_target_encoder_gives_the_bootstrap_contexts_and_follows_by_delta():
                                                          ctx_all[:, :-1]))
     old_target = copy.deepcopy(tr.encoder_target.state_dict())
     out = tr.critic_update(batch, ctx_all)
-    assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
+    assert float(out["loss/q"]) == pytest.approx(expected, rel=1e-5)
     new, online = tr.encoder_target.state_dict(), tr.encoder.state_dict()
     for k in new:
         torch.testing.assert_close(new[k], 0.75 * old_target[k] + 0.25 * online[k])
@@ -440,7 +444,8 @@ def test_critic_update_on_a_batch_cut_to_its_longest_sequence_is_the_masked_upda
 
     tr.load_state_dict(copy.deepcopy(start))
     padded = {k: torch.cat([v, v.new_zeros(v.shape[0], full - cut, *v.shape[2:])], 1)
-              if v.dim() >= 2 and v.shape[1] == cut else v for k, v in batch.items()}
+              if v.dim() >= 2 and v.shape[1] == cut else v for k, v in batch.items()
+              if k != "host"}
     padded["task"] = batch["task"]
     tr.replay.sample(tr.cfg["batch_sequences"], tr.rngs.np)  # the same draw as replay_batch's
     cfg, mask = tr.cfg, padded["mask"]
@@ -461,8 +466,8 @@ def test_critic_update_on_a_batch_cut_to_its_longest_sequence_is_the_masked_upda
     loss_v = objectives.value_loss(tr.v_net(padded["obs"], c_det), q_new, log_prob, tr.alpha,
                                    mask=mask)
     want = torch.autograd.grad(loss_q + loss_v, params, allow_unused=True)
-    assert out["loss/q"] == pytest.approx(float(loss_q.detach()), rel=1e-6)
-    assert out["loss/v"] == pytest.approx(float(loss_v.detach()), rel=1e-6)
+    assert float(out["loss/q"]) == pytest.approx(float(loss_q.detach()), rel=1e-6)
+    assert float(out["loss/v"]) == pytest.approx(float(loss_v.detach()), rel=1e-6)
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, torch.zeros_like(g) if w is None else w,
                                    rtol=1e-5, atol=1e-7)
@@ -570,7 +575,7 @@ def test_oracle_transition_batch_is_eq9_on_independent_transitions_with_the_task
                                                tr.cfg["gamma"], step.not_done))
                        for q in tr.q_net.heads(step.obs, step.act, step.c_t))
     out = tr.critic_step(step, torch.zeros(40, tr.act_dim))
-    assert out["loss/q"] == pytest.approx(expected, rel=1e-5)
+    assert float(out["loss/q"]) == pytest.approx(expected, rel=1e-5)
 
 
 def test_lstm_transition_batch_draws_valid_slots_and_trains_the_encoder_through_them():
@@ -599,7 +604,7 @@ def test_transition_policy_step_ascends_the_soft_value_of_eq6_and_leaves_the_cri
     q_before = copy.deepcopy(tr.q_net.state_dict())
     theta = {k: v.detach().clone() for k, v in tr.policy.named_parameters()}
     out = tr.transition_policy_update(step.obs, step.c_t)
-    assert -out["loss/meta_replay"] == pytest.approx(expected, rel=1e-5)
+    assert -float(out["loss/meta_replay"]) == pytest.approx(expected, rel=1e-5)
     assert all(torch.equal(v, tr.q_net.state_dict()[k]) for k, v in q_before.items())
     assert any(not torch.equal(v, theta[k]) for k, v in tr.policy.named_parameters())
 
@@ -659,3 +664,60 @@ def test_encoder_every_shares_one_encoding_between_critic_steps_and_moves_phi_on
         moved.append(any(not torch.equal(v, tr.encoder.state_dict()[k])
                          for k, v in before.items()))
     assert len(calls) == 2 and moved == [True, False, False, True]
+
+
+def test_deferred_finiteness_checks_raise_at_the_flush_what_the_first_failing_check_would():
+    """FiniteChecks records flags without reading them; the flush reads them all and raises
+    the message check_finite / check_finite_parameters would have raised on the spot, for the
+    first failing check in the order they were made; after a flush nothing is pending."""
+    from kshot_paper.trainer_state import FiniteChecks, check_finite, check_finite_parameters
+
+    net = torch.nn.Linear(2, 2)
+    checks = FiniteChecks()
+    checks.values("step 1", loss_q=torch.tensor(1.0), loss_v=torch.tensor(2.0))
+    checks.parameters("step 1", net=net)
+    checks.flush()  # all finite: nothing raised, nothing left
+    checks.flush()
+    with torch.no_grad():
+        net.bias[1] = float("inf")
+    checks.values("step 2", loss_q=torch.tensor(1.0), loss_v=torch.tensor(float("nan")))
+    checks.parameters("step 2", net=net)
+    checks.values("step 3", loss_q=torch.tensor(float("nan")))
+    with pytest.raises(NonFiniteError) as deferred:
+        checks.flush()
+    with pytest.raises(NonFiniteError) as on_the_spot:
+        check_finite("step 2", loss_q=torch.tensor(1.0), loss_v=torch.tensor(float("nan")))
+    assert str(deferred.value) == str(on_the_spot.value) == "non-finite loss_v in step 2"
+    checks.flush()  # the failed flush left nothing pending
+    checks.parameters("step 4", net=net, log_alpha=torch.tensor(0.0))
+    with pytest.raises(NonFiniteError) as deferred:
+        checks.flush()
+    with pytest.raises(NonFiniteError) as on_the_spot:
+        check_finite_parameters("step 4", net=net, log_alpha=torch.tensor(0.0))
+    assert str(deferred.value) == str(on_the_spot.value)
+    assert str(deferred.value) == "non-finite parameter net.bias after step 4"
+
+
+def test_acting_with_host_copies_of_the_networks_runs_the_same_iterations_bit_for_bit():
+    """The path a GPU run takes (π and φ copied to the host each iteration, θ'_i copied there
+    for the test episode), taken on the CPU with separate copies: the same metrics and
+    parameters as acting with the modules themselves, and the copies follow θ and φ."""
+    runs = []
+    for copies in (False, True):
+        tr = KShotTrainer(_smoke_cfg("ant_dir", n_iterations=3))
+        if copies:
+            tr.use_host_copies()
+            with torch.no_grad():  # stale copies: the refresh must bring θ and φ over
+                for p in (*tr.host_policy.parameters(), *tr.host_encoder.parameters()):
+                    p.zero_()
+        runs.append(([tr.iterate() for _ in range(3)], tr.state_dict()))
+        if copies:
+            tr.refresh_host_copies()
+            for host, module in ((tr.host_policy, tr.policy), (tr.host_encoder, tr.encoder)):
+                for h, p in zip(host.parameters(), module.parameters(), strict=True):
+                    assert torch.equal(h, p)
+    (metrics, state), (metrics_copies, state_copies) = runs
+    assert metrics == metrics_copies
+    for name in ("policy", "q_net", "v_net", "encoder"):
+        for k, v in state[name].items():
+            assert torch.equal(v, state_copies[name][k]), (name, k)
