@@ -2,15 +2,18 @@
 
 Importing the package silences MuJoCo's deprecation warnings (otherwise MuJoCo appends them
 to a ``MUJOCO_LOG.TXT`` in the current directory) and registers the paper's four benchmarks
-with gymnasium under the ``kshot_paper/`` namespace. It also drops the deprecation warning that
-sacred's ``import pkg_resources`` prints on every command (the lock pins a setuptools that still
-has it).
+with gymnasium under the ``kshot_paper/`` namespace. It also drops the deprecation warnings that
+sacred prints on every command: its ``import pkg_resources`` (the lock pins a setuptools that
+still has it) and, on Python 3.12, its use of ``pkgutil.find_loader``.
 """
 
 import warnings
 
 warnings.filterwarnings("ignore", message="pkg_resources is deprecated as an API",
                         category=UserWarning)
+# and, on Python 3.12, the one its dependency probing gives for pkgutil.find_loader
+warnings.filterwarnings("ignore", message="'pkgutil.find_loader' is deprecated",
+                        category=DeprecationWarning)
 
 from kshot_paper._mujoco_quiet import silence_mujoco_warnings  # noqa: E402
 
