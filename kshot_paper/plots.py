@@ -198,7 +198,8 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
     when = f"evaluation at {int(key) // 1000} k env steps" if same else "env steps per row"
     fig.suptitle(f"{benchmark}: what the K trials and the test episode do ({when})",
                  fontsize=10)
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    height = fig.get_size_inches()[1]  # the legend and the title keep their inches
+    fig.tight_layout(rect=(0, 0.45 / height, 1, 1 - 0.35 / height))
     return fig
 
 
