@@ -467,7 +467,10 @@ class SweepProgress:
     of what is left.
 
     Before a run finishes the estimate comes from ``recorded`` (minutes the runs' COMPLETED
-    records took, None where unknown); after, from this sweep's own pace."""
+    records took, None where unknown); after, from this sweep's own runs: each is taken to
+    have started when a slot came free (the first ``slots`` at the start), to last as long as
+    the finished ones did on average, and the runs not yet started fill the slots as they
+    free up, so runs that started together are not counted as if one followed the other."""
 
     def __init__(self, total: int, slots: int, recorded: list[float | None] = (),
                  clock=time.monotonic):
@@ -479,6 +482,9 @@ class SweepProgress:
         self.recorded = known[len(known) // 2] if known else None  # the median
         self.done = 0
         self.start = clock()
+        self.running = [self.start] * self.slots  # start times of the runs in flight
+        self.started = self.slots
+        self.durations: list[float] = []
 
     def start_line(self) -> str:
         line = f"training {self.total} runs, {self.slots} at a time"
@@ -490,11 +496,26 @@ class SweepProgress:
 
     def finished(self, name: str, what: str) -> str:
         self.done += 1
-        elapsed = (self.clock() - self.start) / 60
+        now = self.clock()
+        self.durations.append(now - (self.running.pop(0) if self.running else self.start))
+        if self.started < self.total:  # its slot takes the next run
+            self.running.append(now)
+            self.started += 1
         left = self.total - self.done
-        tail = (f"about {_minutes(elapsed / self.done * left)} left" if left
-                else "the last one")
-        return f"[{self.done}/{self.total}] {name}: {what} ({_minutes(elapsed)} in; {tail})"
+        rest = self._left(now) if left else 0.0
+        tail = ("the last one" if not left else "the rest due about now" if rest < 60
+                else f"about {_minutes(rest / 60)} left")
+        return (f"[{self.done}/{self.total}] {name}: {what} "
+                f"({_minutes((now - self.start) / 60)} in; {tail})")
+
+    def _left(self, now: float) -> float:
+        """Seconds until the last run ends, at the finished runs' mean duration."""
+        mean = sum(self.durations) / len(self.durations)
+        free = sorted(max(t + mean, now) for t in self.running) or [now]
+        for _ in range(self.total - self.started):  # each takes the first slot to free up
+            free.append(free.pop(0) + mean)
+            free.sort()
+        return max(free) - now
 
 
 @dataclass

@@ -307,13 +307,20 @@ def test_sweep_progress_counts_runs_and_estimates_what_is_left():
     assert p.start_line() == ("training 5 runs, 2 at a time; about 60 min (recorded runs "
                               "took 20 min each)")
     now[0] = 600.0
+    # two runs started together: a's 10 min say the other ends now, runs 3 and 4 take the
+    # slots now and run 5 follows one of them: 20 min (not 4 runs × 10 min one after another)
     assert p.finished("a", "test return 1.00") == ("[1/5] a: test return 1.00 (10 min in; "
-                                                   "about 40 min left)")
+                                                   "about 20 min left)")
     now[0] = 900.0
-    assert p.finished("b", "x").endswith("(15 min in; about 22 min left)")
+    # b took 15 (mean 12.5): run 3 (from 10 min) ends at 22.5, run 4 (from 15) at 27.5, and
+    # run 5 follows run 3 to 35, 20 min from now
+    assert p.finished("b", "x").endswith("(15 min in; about 20 min left)")
     for name in "cde":
         line = p.finished(name, "x")
     assert line.startswith("[5/5] e") and line.endswith("the last one)")
+    together = experiments.SweepProgress(2, 2, clock=lambda: now[0])
+    now[0] = 900.0 + 87 * 60  # the other of two runs started together is due as well
+    assert together.finished("f", "x").endswith("(87 min in; the rest due about now)")
     fresh = experiments.SweepProgress(1, 4)
     assert fresh.slots == 1 and "first run to finish sets the estimate" in fresh.start_line()
     with pytest.raises(ValueError, match="total=0"):
