@@ -41,6 +41,13 @@ that runs compare across commits):
    in the products' kernels, from the share of the step that torch's profiler finds in them,
    ``critic_products_share_of_step``).
 
+7. ``updates/<benchmark>/<preset>`` for the long and strong presets: the update loop of one
+   iteration as ``iterate`` runs it (the critic steps on the preset's batches, a fresh encoding
+   every ``encoder_every`` steps, and the replay meta-updates), timed on a block of its steps
+   after a short warm-up iteration fills D: ``critic_updates_per_s`` (the critic steps alone),
+   ``meta_update_ms`` and ``update_loop_s`` (the preset's ``critic_updates`` and
+   ``replay_meta_updates`` at those rates: what an iteration spends on updates).
+
 ``--quick`` runs fewer repeats and iterations (a check that the table builds, numbers noisier).
 
 ``--device cuda`` runs instead the device check (``device_rows``) against the CPU, in a few
@@ -533,6 +540,51 @@ def trainer_rows(iterations: int, repeats: int,
     return [*iteration.values(), *critic.values(), sac, vs_sac, peak]
 
 
+def updates_row(benchmark: str, preset: str, block: int, **sizes) -> dict:
+    """``updates/<benchmark>/<preset>`` (the module docstring): ``block`` critic steps of the
+    preset's update loop, then as many replay meta-updates, each timed as the loop runs them
+    (CPU seconds, this process); ``sizes`` override the preset's (the tests shrink it)."""
+    from kshot_paper.trainer import KShotTrainer
+
+    cfg = trainer_config(benchmark, preset, **sizes)
+    # the warm-up iteration only fills D: the shapes are the preset's, its loop is cut short
+    trainer = KShotTrainer({**cfg, "critic_updates": 2, "replay_meta_updates": 1})
+    trainer.iterate()
+    every = cfg["encoder_every"]
+
+    def critic(u):
+        if cfg["batch_transitions"]:
+            return trainer.transition_updates(False, reuse=u % every > 0)
+        return trainer.critic_update(*trainer.replay_batch())
+
+    # on whole sequences the loop's meta-update reuses the critic step's batch: drawn untimed
+    drawn = [] if cfg["batch_transitions"] else [trainer.replay_batch() for _ in range(block)]
+
+    def meta(u):
+        if cfg["batch_transitions"]:
+            return trainer.transition_updates(True, reuse=u % every > 0)
+        return trainer.replay_meta_update(*drawn[u])
+
+    critic(0)
+    with Stopwatch() as critic_watch:
+        for u in range(block):
+            critic(u)
+        trainer.checks.flush()  # the iteration's own read of the checks' flags
+    with Stopwatch() as meta_watch:
+        for u in range(block):
+            meta(u)
+        trainer.checks.flush()
+    per_critic = critic_watch.cpu / block
+    # with transition batches a meta step is a critic step and a θ step on the same draw
+    per_meta = meta_watch.cpu / block - (per_critic if cfg["batch_transitions"] else 0.0)
+    loop = cfg["critic_updates"] * per_critic + cfg["replay_meta_updates"] * per_meta
+    return {"row": f"updates/{benchmark}/{preset}", "critic_updates": cfg["critic_updates"],
+            "replay_meta_updates": cfg["replay_meta_updates"],
+            "batch_transitions": cfg["batch_transitions"], "encoder_every": every,
+            "critic_updates_per_s": 1 / per_critic, "critic_step_ms": 1e3 * per_critic,
+            "meta_update_ms": 1e3 * per_meta, "update_loop_s": loop, "block": block}
+
+
 # --------------------------------------------------------------------------- device check
 
 
@@ -659,6 +711,11 @@ def summary(row: dict) -> str:
         return (f"{1e3 * row['step_s']:.1f} ms per step, "
                 f"{row['valid_transitions_per_batch']:.0f} transitions: "
                 f"{row['per_transition_us']:.1f} us/transition{vs}")
+    if name.startswith("updates/"):
+        return (f"{row['critic_updates_per_s']:.0f} critic updates/s "
+                f"({row['critic_step_ms']:.1f} ms), meta-update {row['meta_update_ms']:.1f} ms: "
+                f"{row['critic_updates']} + {row['replay_meta_updates']} an iteration take "
+                f"{row['update_loop_s']:.1f} s")
     if name == "sac_reference":
         return f"{1e3 * row['update_s']:.2f} ms per SAC update (2x256, batch {row['batch']})"
     if name == "critic_vs_sac":
@@ -719,6 +776,9 @@ def main(argv: list[str] | None = None) -> dict:
         add(meta_gradient_row(repeats))
         for row in trainer_rows(1 if args.quick else 2, repeats):
             add(row)
+        for preset in ("long", "strong"):
+            for benchmark in ("cheetah_dir", "ant_dir"):
+                add(updates_row(benchmark, preset, 24 if args.quick else 96))
     result = {"machine": machine(), "quick": args.quick, "device": args.device,
               "seconds": time.perf_counter() - start, "rows": rows,
               "targets": {name: verdict(r) for r in rows if (name := r["row"]) in TARGETS}}

@@ -457,6 +457,28 @@ def test_bench_trainer_rows_have_the_names_and_keys_that_runs_compare_by():
         assert name in TARGETS and verdict(rows[name]).split()[0] in ("met", "NOT")
 
 
+@pytest.mark.parametrize("preset", ["long", "strong"])
+def test_bench_updates_row_times_the_presets_update_loop(preset):
+    """``updates/<benchmark>/<preset>``, the long and strong structure at small widths: the
+    loop's cost is its critic steps and meta-updates at the measured rates, and the row says
+    which batches and schedule it timed."""
+    from kshot_paper.bench import summary, updates_row
+    from kshot_paper.config import PRESETS
+
+    small = {"horizon": 20, "hidden": (32, 32), "context_dim": 16, "embed_dim": 16,
+             "n_eval_tasks": 2, "max_env_steps": None}
+    row = updates_row("cheetah_dir", preset, 4, **small)
+    want = PRESETS["cheetah_dir"][preset]
+    assert row["row"] == f"updates/cheetah_dir/{preset}"
+    assert (row["critic_updates"], row["replay_meta_updates"], row["batch_transitions"]) == (
+        want["critic_updates"], want["replay_meta_updates"], want.get("batch_transitions", 0))
+    assert row["critic_updates_per_s"] == pytest.approx(1e3 / row["critic_step_ms"])
+    assert row["update_loop_s"] == pytest.approx(
+        (row["critic_updates"] * row["critic_step_ms"]
+         + row["replay_meta_updates"] * row["meta_update_ms"]) / 1e3)
+    assert row["critic_step_ms"] > 0 and "critic updates/s" in summary(row)
+
+
 def test_bench_device_check_compares_updates_times_iterations_and_runs_the_smoke_preset():
     """``--device``'s rows, run here CPU against CPU at smoke size: the same state and batch
     give the same losses and gradients (error 0), both iterations are timed, and every smoke
