@@ -15,6 +15,7 @@ References, shipped in ``kshot_paper/data/`` (provenance in ``docs/pearl_referen
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +52,13 @@ PEARL_LOGS = Path(__file__).with_name("data") / "pearl_paper_logs.csv"
 BASELINES = {"maml": "MAML", "promp": "ProMP", "rl2": "RL²"}  # MAML: its TRPO variant
 
 
+@lru_cache(maxsize=4)
+def _read_logs(path: str) -> pd.DataFrame:
+    return pd.read_csv(path)  # read once: a table asks for each benchmark, method and budget
+
+
 def _paper_logs(benchmark: str, method: str, path: str | Path) -> pd.DataFrame:
-    df = pd.read_csv(path)
+    df = _read_logs(str(path))
     known = sorted(df.benchmark.unique())
     if benchmark not in known:
         raise ValueError(f"benchmark={benchmark!r} has no PEARL logs; choose one of {known}")
@@ -182,7 +188,7 @@ def readme_rows(benchmark: str, records: list[Record], budgets=BUDGETS) -> list[
         rows.append([benchmark, "PEARL ×5",
                      *(_mean_std(pearl_logs_at(benchmark, b)) for b in budgets), ""])
         finals = baseline_finals(benchmark)
-        rows.append([benchmark, ", ".join(f"{r.name} {_minus(r.final)}" for r in
+        rows.append([benchmark, ", ".join(f"{r.name} {whole_number(r.final)}" for r in
                                           finals.itertuples())
                      + " (finals at " + ", ".join(f"{r.env_steps / 1e6:.0f} M"
                                                   for r in finals.itertuples()) + ")",
@@ -190,7 +196,8 @@ def readme_rows(benchmark: str, records: list[Record], budgets=BUDGETS) -> list[
     return rows
 
 
-def _minus(x: float) -> str:
+def whole_number(x: float) -> str:
+    """``x`` rounded to a whole number, with the typographic minus the tables and figures use."""
     return f"{x:.0f}".replace("-", "−")
 
 
@@ -220,8 +227,8 @@ def claim(benchmark: str, records: list[Record], budget: int = BUDGETS[-1]) -> s
                else f"above {above[0]} only")
     gaps = ", ".join(f"{mean - f:+.0f}".replace("-", "−") for f in finals.final)
     steps = finals.env_steps.min()
-    return (f"{benchmark}: K-shot {_minus(mean)} (n = {len(values)}), MAML "
-            f"{_minus(finals.final.iloc[0])}, ProMP {_minus(finals.final.iloc[1])}: "
+    return (f"{benchmark}: K-shot {whole_number(mean)} (n = {len(values)}), MAML "
+            f"{whole_number(finals.final.iloc[0])}, ProMP {whole_number(finals.final.iloc[1])}: "
             f"{verdict} ({gaps}) at 1/{steps / budget:.0f} of their env steps")
 
 

@@ -226,15 +226,17 @@ PEARL_CAPTION = ("PEARL's own logs: the 5 runs behind PEARL's Fig. 3 (Rakelly et
 BASELINE_COLOURS = {"maml": "tab:brown", "promp": "tab:olive", "rl2": "tab:cyan"}
 
 
-def _minus(x: float) -> str:
-    return f"{x:.0f}".replace("-", "−")
-
-
 def _references(ax, bench: str, budget: float) -> None:
     """PEARL's own 5 seeds (mean and band) up to ``budget`` env steps, the reimplementation's
     seed (thin, dashed), the published baselines' finals as horizontal lines and the target
     (PEARL's mean at ``budget``) as a star."""
-    from kshot_paper.budgets import PEARL_LABEL, baseline_finals, pearl_curve, pearl_logs_band
+    from kshot_paper.budgets import (
+        PEARL_LABEL,
+        baseline_finals,
+        pearl_curve,
+        pearl_logs_band,
+        whole_number,
+    )
 
     grid, mean, sd, n = pearl_logs_band(bench, budget, points=60)
     ax.plot(grid, mean, color="grey", lw=2.2, label=f"PEARL's own logs (mean ± std, n = {n})")
@@ -245,9 +247,9 @@ def _references(ax, bench: str, budget: float) -> None:
     for row in baseline_finals(bench).itertuples():
         ax.axhline(row.final, color=BASELINE_COLOURS[row.method], ls="-.", lw=1.1,
                    label=f"{row.name} final after {row.env_steps / 1e6:.0f} M env steps "
-                         f"(n = {row.n}): {_minus(row.final)}")
+                         f"(n = {row.n}): {whole_number(row.final)}")
     ax.plot([grid[-1]], [mean[-1]], marker="*", ms=13, color="black", ls="none",
-            label=f"target: PEARL at {grid[-1] / 1000:.0f} k ({_minus(mean[-1])})")
+            label=f"target: PEARL at {grid[-1] / 1000:.0f} k ({whole_number(mean[-1])})")
 
 
 def fig4_long(records_by_benchmark: dict[str, list[Record]]):

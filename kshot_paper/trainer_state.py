@@ -83,9 +83,10 @@ class Rngs:
 
 
 def check_finite(where: str, **values: torch.Tensor) -> None:
-    for name, v in values.items():
-        if not torch.isfinite(v).all():
-            raise NonFiniteError(f"non-finite {name} in {where}")
+    """``NonFiniteError`` naming the first non-finite one of ``values``, read on the spot."""
+    checks = FiniteChecks()
+    checks.values(where, **values)
+    checks.flush()
 
 
 def _named_parameters(parts: dict) -> list[tuple[str, torch.Tensor]]:
@@ -95,19 +96,11 @@ def _named_parameters(parts: dict) -> list[tuple[str, torch.Tensor]]:
 
 
 def check_finite_parameters(where: str, **parts: torch.nn.Module | torch.Tensor) -> None:
-    """``NonFiniteError`` naming the first non-finite parameter of ``parts`` (modules, tensors).
-
-    One reduction and one sync for all of them: the float64 sum of a float32 tensor is finite
-    exactly when every element is (float32 values cannot overflow it), and so is their total.
-    """
-    named = _named_parameters(parts)
-    with torch.no_grad():
-        total = torch.stack([p.sum(dtype=torch.float64) for _, p in named]).sum()
-        if bool(torch.isfinite(total)):
-            return
-        for name, p in named:
-            if not bool(torch.isfinite(p).all()):
-                raise NonFiniteError(f"non-finite parameter {name.rstrip('.')} after {where}")
+    """``NonFiniteError`` naming the first non-finite parameter of ``parts`` (modules, tensors),
+    read on the spot: one reduction per parameter and one sync for all of them."""
+    checks = FiniteChecks()
+    checks.parameters(where, **parts)
+    checks.flush()
 
 
 class FiniteChecks:
