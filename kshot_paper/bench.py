@@ -48,6 +48,13 @@ that runs compare across commits):
    ``meta_update_ms`` and ``update_loop_s`` (the preset's ``critic_updates`` and
    ``replay_meta_updates`` at those rates: what an iteration spends on updates).
 
+8. ``critic_kernels/<benchmark>`` and ``critic_fixed_cost/<benchmark>``
+   (:mod:`kshot_paper.critic_cost`): the quick critic step's operators under the profiler, each
+   product shape's fraction of the bare peak and the ``ceiling`` the step would reach with
+   everything but its products and LSTM free; and its CPU time fitted as fixed + slope ·
+   transitions over several horizons, with ``critic_fixed_cost/ant_dir_vs_cheetah_dir``: the
+   per-transition ratio the fits give, and the fixed cost Ant's step would need for 1.25.
+
 ``--quick`` runs fewer repeats and iterations (a check that the table builds, numbers noisier).
 
 ``--device cuda`` runs instead the device check (``device_rows``) against the CPU, in a few
@@ -89,6 +96,8 @@ TARGETS = {  # row -> (key, comparison, bound), the targets set for the rows
     "meta_gradient": ("ratio", "<=", 3.0),
     "iteration/ant_dir": ("vs_cheetah_dir", "<=", 1.3),
     "critic_update/ant_dir": ("per_transition_vs_cheetah_dir", "<=", 1.25),
+    "critic_fixed_cost/ant_dir_vs_cheetah_dir": ("ratio", "<=", 1.25),
+    "critic_kernels/cheetah_dir": ("ceiling", ">=", 0.8),
     "matmul_peak": ("critic_fraction/cheetah_dir", ">=", 0.8),
     "device/compare/ant_dir": ("max_relative_error", "<=", 1e-4),
 }
@@ -729,6 +738,21 @@ def summary(row: dict) -> str:
                              if k.startswith("critic_products_fraction/"))
         return (f"{row['gflop_per_s']:.1f} GFLOP/s bare; critic step's fraction: {fractions} "
                 f"(its products alone: {products})")
+    if name.startswith("critic_kernels/"):
+        slow = min(row["slowest_shapes"], key=lambda s: s["fraction_of_peak"])
+        return (f"products {100 * row['share']['products']:.0f}% of the step at "
+                f"{row['products_fraction_of_peak']:.2f} of peak, LSTM "
+                f"{100 * row['share']['lstm']:.0f}% at {row['lstm_fraction_of_peak']:.2f}, rest "
+                f"{100 * row['share']['rest']:.0f}%; ceiling {row['ceiling']:.2f}; slowest "
+                f"{slow['op']} {'x'.join(map(str, slow['shapes'][-2]))}·"
+                f"{'x'.join(map(str, slow['shapes'][-1]))} at {slow['fraction_of_peak']:.2f}")
+    if name.startswith("critic_fixed_cost/") and "fixed_ms_for_bound" in row:
+        return (f"per transition {row['ratio']:.2f}x (slopes {row['slope_ratio']:.2f}x); "
+                f"fixed {row['fixed_ms']:.1f} ms, {row['bound']:g}x needs <= "
+                f"{row['fixed_ms_for_bound']:.1f} ms")
+    if name.startswith("critic_fixed_cost/"):
+        return (f"{row['fixed_ms']:.1f} ms fixed + {row['per_transition_us']:.1f} us/transition "
+                f"(rms residual {row['residual_ms']:.1f} ms; horizons {row['horizons']})")
     if name.startswith("device/compare/"):
         return (f"{row['device']} vs {row['reference']}: max relative error "
                 f"{row['max_relative_error']:.1e} ({row['worst']})")
@@ -738,6 +762,25 @@ def summary(row: dict) -> str:
         return ", ".join(f"{k} {v['status']}/{v['resumed_status']}" for k, v in row.items()
                          if isinstance(v, dict))
     return ""
+
+
+def critic_cost_rows(steps: int, benchmarks=("cheetah_dir", "ant_dir"), preset: str = "quick",
+                     **sizes) -> list[dict]:
+    """Rows 8 (the module docstring): per benchmark the quick critic step's kernels and its
+    fixed-cost fit, then the second benchmark's per-transition cost over the first's."""
+    from kshot_paper import critic_cost
+    from kshot_paper.trainer import KShotTrainer
+
+    rows, fits = [], {}
+    for benchmark in benchmarks:
+        trainer = KShotTrainer(trainer_config(benchmark, preset, **sizes))
+        trainer.iterate()
+        rows.append(critic_cost.kernels_row(trainer, benchmark, steps))
+        fits[benchmark] = critic_cost.fixed_cost_row(benchmark, steps, preset, **sizes)
+        rows.append(fits[benchmark])
+    first = benchmarks[0]
+    rows += [critic_cost.fixed_cost_verdict(fits, first, b) for b in benchmarks[1:]]
+    return rows
 
 
 def machine() -> dict:
@@ -779,6 +822,8 @@ def main(argv: list[str] | None = None) -> dict:
         for preset in ("long", "strong"):
             for benchmark in ("cheetah_dir", "ant_dir"):
                 add(updates_row(benchmark, preset, 24 if args.quick else 96))
+        for row in critic_cost_rows(4 if args.quick else 12):
+            add(row)
     result = {"machine": machine(), "quick": args.quick, "device": args.device,
               "seconds": time.perf_counter() - start, "rows": rows,
               "targets": {name: verdict(r) for r in rows if (name := r["row"]) in TARGETS}}

@@ -493,3 +493,52 @@ def test_bench_device_check_compares_updates_times_iterations_and_runs_the_smoke
     assert {"loss/q", "loss/v", "loss/meta_replay"} <= set(compare["relative_errors"])
     assert timing["cpu_second_s"] > 0 and timing["speedup"] > 0
     assert smoke["nav2d"]["status"] == smoke["nav2d"]["resumed_status"] == "COMPLETED"
+
+
+def test_the_fixed_cost_fit_recovers_a_line_and_refuses_batches_of_one_size():
+    from kshot_paper.critic_cost import fit_fixed_cost
+
+    points = [(n, 5e-3 + 30e-6 * n) for n in (150, 300, 300, 600, 1200)]
+    fit = fit_fixed_cost(points)
+    assert fit["fixed_ms"] == pytest.approx(5.0) and fit["per_transition_us"] == pytest.approx(30)
+    assert fit["residual_ms"] == pytest.approx(0, abs=1e-9)
+    with pytest.raises(ValueError, match="every timed batch held 300 transitions"):
+        fit_fixed_cost([(300, 0.01), (300, 0.02)])
+
+
+def test_the_fixed_cost_verdict_is_the_fits_ratio_and_the_fixed_cost_that_meets_the_bound():
+    """Ant's per-transition cost over cheetah's at each one's median batch, by hand; and with
+    the fixed cost the verdict asks for, the ratio is the bound."""
+    from kshot_paper.critic_cost import fixed_cost_verdict
+
+    rows = {"a": {"fixed_ms": 5.0, "per_transition_us": 30.0, "median_transitions_at_preset": 1200},
+            "b": {"fixed_ms": 8.0, "per_transition_us": 30.0, "median_transitions_at_preset": 300}}
+    v = fixed_cost_verdict(rows, "a", "b")
+    per_a = 5000 / 1200 + 30
+    assert v["ratio"] == pytest.approx((8000 / 300 + 30) / per_a)
+    assert v["ratio_with_first_slope"] == v["ratio"] and v["slope_ratio"] == 1
+    rows["b"]["fixed_ms"] = v["fixed_ms_for_bound"]
+    assert fixed_cost_verdict(rows, "a", "b")["ratio"] == pytest.approx(1.25)
+
+
+def test_bench_critic_cost_rows_split_the_step_and_fit_its_fixed_cost():
+    """Rows 8 at smoke size: the profiled shares add to 1, the ceiling (only the products and
+    the LSTM paid) is above the step's own fraction of the peak, and the fit's batches come
+    from the three horizons."""
+    from kshot_paper.bench import TARGETS, critic_cost_rows, summary, verdict
+
+    rows = {r["row"]: r for r in critic_cost_rows(3, preset="smoke")}
+    assert list(rows) == ["critic_kernels/cheetah_dir", "critic_fixed_cost/cheetah_dir",
+                          "critic_kernels/ant_dir", "critic_fixed_cost/ant_dir",
+                          "critic_fixed_cost/ant_dir_vs_cheetah_dir"]
+    for bench in ("cheetah_dir", "ant_dir"):
+        k = rows[f"critic_kernels/{bench}"]
+        assert sum(k["share"].values()) == pytest.approx(1.0)
+        assert 0 < k["share"]["products"] < 1 and 0 < k["share"]["lstm"] < 1
+        assert k["ceiling"] > k["step_fraction_of_peak"] > 0
+        assert all(s["fraction_of_peak"] > 0 for s in k["slowest_shapes"])
+        fit = rows[f"critic_fixed_cost/{bench}"]
+        assert fit["horizons"] == [20, 10, 5] and len(fit["points"]) == 9
+        assert summary(fit) and summary(k).startswith("products")
+    v = rows["critic_fixed_cost/ant_dir_vs_cheetah_dir"]
+    assert v["row"] in TARGETS and verdict(v).split()[0] in ("met", "NOT")
