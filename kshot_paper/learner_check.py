@@ -329,6 +329,17 @@ def _per_100k(rec) -> tuple[float, str]:
     return wall * 1e5 / steps, "wall"
 
 
+def _env_steps_per_iteration(rec) -> float:
+    """The env steps an iteration of ``rec`` made, on average over the run (on Ant, episodes
+    that end early make iterations shorter than n_tasks · (K + 1) · H); that nominal number
+    for a record that does not say."""
+    cfg = rec.config
+    nominal = cfg.get("n_tasks", 1) * (cfg.get("trials", 0) + 1) * cfg.get("horizon", 1)
+    iterations = len(rec.metric("loss/q"))  # logged once an iteration
+    steps = rec.info.get("env_steps")
+    return steps / iterations if iterations and steps else float(nominal)
+
+
 def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("records/long"),
            method: str = "oracle"):
     """One row per rung of ``benchmark``'s learner ladder: the long preset's own ``method``
@@ -355,7 +366,7 @@ def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("rec
     rows = []
     for key, rs in groups.items():
         cfg = rs[0].config
-        per_step = cfg.get("n_tasks", 1) * (cfg.get("trials", 0) + 1) * cfg.get("horizon", 1)
+        per_step = np.mean([_env_steps_per_iteration(r) for r in rs])
         row = {"rung": rung_label(key, steps=takes_a_step(cfg)), "seeds": len(rs)}
         for b in LADDER_BUDGETS:
             vals = [at_steps(r.metric("test/return").step, r.metric("test/return").value, b)
@@ -408,18 +419,22 @@ def update_docs(path: Path = Path("docs/learner.md"), benchmark: str = "cheetah_
                 **kw) -> list[str]:
     """Rewrite the ladder tables of ``path`` from the records: the text between
     ``<!-- ladder:METHOD -->`` and ``<!-- /ladder:METHOD -->`` becomes
-    ``ladder_markdown(benchmark, method=METHOD)``. Returns the methods whose table changed."""
+    ``ladder_markdown(benchmark, method=METHOD)``, and between ``<!-- ladder:BENCH/METHOD -->``
+    and its end mark, BENCH's table. Returns the marks whose table changed."""
     text = Path(path).read_text()
     changed = []
-    for method in ("oracle", "kshot", "none"):
-        start, end = f"<!-- ladder:{method} -->\n", f"\n<!-- /ladder:{method} -->"
+    marks = [(m, benchmark, m) for m in ("oracle", "kshot", "none")]
+    marks += [(f"{b}/{m}", b, m) for b in MUJOCO for m in ("oracle", "kshot", "none")]
+    for mark, bench, method in marks:
+        start, end = f"<!-- ladder:{mark} -->\n", f"<!-- /ladder:{mark} -->"
         if start not in text:
             continue
         head, rest = text.split(start, 1)
         old, tail = rest.split(end, 1)
-        new = ladder_markdown(benchmark, method=method, **kw)
+        old, end = old.removesuffix("\n"), "\n" + end  # an empty table: the marks adjoin
+        new = ladder_markdown(bench, method=method, **kw)
         if new != old:
-            changed.append(method)
+            changed.append(mark)
         text = head + start + new + end + tail
     Path(path).write_text(text)
     return changed

@@ -137,10 +137,16 @@ def test_the_docs_command_rewrites_only_the_marked_tables(tmp_path, monkeypatch)
     assert doc.read_text() == ("intro\n<!-- ladder:kshot -->\n| kshot table |\n"
                                "<!-- /ladder:kshot -->\nend\n")
     assert learner_check.update_docs(doc) == []
+    doc.write_text("<!-- ladder:ant_dir/oracle -->\nold\n<!-- /ladder:ant_dir/oracle -->\n")
+    monkeypatch.setattr(learner_check, "ladder_markdown",
+                        lambda bench, method, **kw: f"| {bench} {method} |")
+    assert learner_check.update_docs(doc) == ["ant_dir/oracle"]
+    assert "| ant_dir oracle |" in doc.read_text()
 
 
-@pytest.mark.parametrize("method", ["oracle", "kshot", "none"])
-def test_the_docs_hold_the_ladder_tables_the_records_give(method):
+@pytest.mark.parametrize("benchmark, method", [("cheetah_dir", "oracle"), ("cheetah_dir", "kshot"),
+                                               ("cheetah_dir", "none"), ("ant_dir", "oracle")])
+def test_the_docs_hold_the_ladder_tables_the_records_give(benchmark, method):
     """docs/learner.md shows `python -m kshot_paper.learner_check table` as the committed
     records give it: commit a probe's record with the table it changes."""
     from pathlib import Path
@@ -148,7 +154,7 @@ def test_the_docs_hold_the_ladder_tables_the_records_give(method):
     from kshot_paper.learner_check import ladder_markdown
 
     root = Path(__file__).resolve().parents[1]
-    table = ladder_markdown("cheetah_dir", method=method,
+    table = ladder_markdown(benchmark, method=method,
                             probes=root / "records" / "probes" / "learner",
                             long_records=root / "records" / "long")
     assert table in (root / "docs" / "learner.md").read_text()
@@ -187,3 +193,23 @@ def test_the_behaviour_figure_has_a_row_per_strong_learner_and_says_when_none(tm
     assert len(strong) >= 4
     with pytest.raises(ValueError, match="no strong-preset record with behaviour.json"):
         lc.behaviour_figure(probes=tmp_path / "empty", figures_dir=tmp_path)
+
+
+def test_the_ladder_counts_gradient_steps_per_env_step_that_the_run_made():
+    """On Ant, episodes that end early make iterations shorter than n_tasks · (K + 1) · H: an
+    iteration's env steps are the run's env steps over its iterations (one loss/q each)."""
+    import pandas as pd
+
+    from kshot_paper.learner_check import _env_steps_per_iteration
+
+    class Rec:
+        config = {"n_tasks": 2, "trials": 2, "horizon": 200}
+        info = {"env_steps": 7000}
+        metrics = pd.DataFrame({"name": ["loss/q"] * 10, "step": range(10), "value": 0.0})
+
+        def metric(self, name):
+            return self.metrics[self.metrics.name == name][["step", "value"]]
+
+    assert _env_steps_per_iteration(Rec()) == 700
+    Rec.metrics = Rec.metrics.iloc[:0]
+    assert _env_steps_per_iteration(Rec()) == 1200  # no iterations logged: the nominal count
