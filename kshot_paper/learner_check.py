@@ -506,37 +506,64 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
     return paths
 
 
-def behaviour_figure(probes: Path = PROBES, figures_dir="figures") -> list[Path]:
-    """``figures/behaviour_cheetah_dir_strong.png``: what the K trials and the test episode of
-    the strong preset's learners do on cheetah_dir, per seed (rows: K-shot at each step size it
-    was trained with, context only, then the oracle), from the records' ``behaviour.json``."""
+def _base_config(benchmark: str, method: str, adaptation: str) -> dict:
+    """The long preset's config of a learner: the base its rungs are keyed against."""
+    from kshot_paper.config import resolved_config
+
+    named = [benchmark, "long"] + ([method] if method in ("oracle", "random") else [])
+    return resolved_config(named, {"adaptation": adaptation} if method == "kshot" else {})
+
+
+def on_strong_schedule(rec, benchmark: str, bases: dict | None = None) -> bool:
+    """Whether ``rec`` ran the strong preset's schedule and nothing else beside it (at any
+    step size): its rung key, step sizes left out, is the strong preset's."""
+    cfg = rec.config
+    if "algo" in cfg:
+        return False
+    which = (benchmark, cfg.get("method", "kshot"), cfg.get("adaptation", "reparam"))
+    bases = {} if bases is None else bases
+    if which not in bases:
+        bases[which] = _base_config(*which)
+    key = {(k, v) for k, v in rung_key(rec, bases[which]) if k not in _STEP_SIZES}
+    return key == set(strong_key(benchmark))
+
+
+def behaviour_figure(probes: Path = PROBES, figures_dir="figures",
+                     benchmarks=("cheetah_dir", "ant_dir")) -> list[Path]:
+    """``figures/behaviour_<benchmark>_strong.png``: what the K trials and the test episode of
+    the strong preset's learners do, per seed (rows: K-shot at each step size it was trained
+    with, context only, then the oracle), from the records' ``behaviour.json``; for each of
+    ``benchmarks`` that has such records."""
     import matplotlib.pyplot as plt
 
     from kshot_paper.plots import behaviour_figure as draw
     from kshot_paper.plots import save
     from kshot_paper.records import load_records, takes_a_step
 
-    keys = strong_key()  # the schedule: every step size, and the learners that take none
-    rows = {}
-    ours = [r for r in load_records(Path(probes) / "cheetah_dir") if "algo" not in r.config]
-
     def order(rec):  # K-shot at each step size, then context only, then the oracle
         steps = takes_a_step(rec.config)
         return (not steps, rec.config["method"] == "oracle",
                 -rec.config["inner_lr"] if steps else 0, rec.config["seed"])
 
-    for rec in sorted(ours, key=order):
-        same = {k: rec.config.get(k) for k, _ in keys} == dict(keys)
-        if same and rec.behaviour:
-            what = ("oracle" if rec.config["method"] == "oracle"
-                    else f"K-shot, β = {rec.config['inner_lr']:g}" if takes_a_step(rec.config)
-                    else "context only")
-            rows[f"{what}, seed {rec.config['seed']}"] = rec
-    if not rows:
-        raise ValueError(f"no strong-preset record with behaviour.json under {probes}")
-    fig = draw(rows, "cheetah_dir", n_tasks=2)
-    paths = save(fig, "behaviour_cheetah_dir_strong", figures_dir)
-    plt.close(fig)
+    paths, bases = [], {}
+    for benchmark in benchmarks:
+        folder = Path(probes) / benchmark
+        recs = [r for r in (load_records(folder) if folder.is_dir() else [])
+                if "algo" not in r.config]  # the references keep no behaviour
+        rows = {}
+        for rec in sorted(recs, key=order):
+            if rec.behaviour and on_strong_schedule(rec, benchmark, bases):
+                what = ("oracle" if rec.config["method"] == "oracle"
+                        else f"K-shot, β = {rec.config['inner_lr']:g}"
+                        if takes_a_step(rec.config) else "context only")
+                rows[f"{what}, seed {rec.config['seed']}"] = rec
+        if rows:
+            fig = draw(rows, benchmark, n_tasks=2)
+            paths += save(fig, f"behaviour_{benchmark}_strong", figures_dir)
+            plt.close(fig)
+    if not paths:
+        raise ValueError(f"no strong-preset record with behaviour.json under {probes} for "
+                         f"{', '.join(benchmarks)}")
     return paths
 
 
