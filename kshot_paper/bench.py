@@ -53,7 +53,9 @@ that runs compare across commits):
    product shape's fraction of the bare peak and the ``ceiling`` the step would reach with
    everything but its products and LSTM free; and its CPU time fitted as fixed + slope ·
    transitions over several horizons, with ``critic_fixed_cost/ant_dir_vs_cheetah_dir``: the
-   per-transition ratio the fits give, and the fixed cost Ant's step would need for 1.25.
+   per-transition ratio the fits give, and the fixed cost Ant's step would need for 1.25; and
+   ``critic_fixed_cost/<benchmark>/strong``: the strong preset's critic step on 256, 128 and
+   64 independent transitions, fitted the same way.
 
 ``--quick`` runs fewer repeats and iterations (a check that the table builds, numbers noisier).
 
@@ -750,6 +752,11 @@ def summary(row: dict) -> str:
         return (f"per transition {row['ratio']:.2f}x (slopes {row['slope_ratio']:.2f}x); "
                 f"fixed {row['fixed_ms']:.1f} ms, {row['bound']:g}x needs <= "
                 f"{row['fixed_ms_for_bound']:.1f} ms")
+    if name.startswith("critic_fixed_cost/") and "fixed_share_at_preset" in row:
+        return (f"{row['fixed_ms']:.1f} ms fixed + {row['per_transition_us']:.1f} us/transition "
+                f"(rms residual {row['residual_ms']:.1f} ms; batches {row['batches']}): fixed "
+                f"{100 * row['fixed_share_at_preset']:.0f}% of a {max(row['batches'])}-"
+                "transition step")
     if name.startswith("critic_fixed_cost/"):
         return (f"{row['fixed_ms']:.1f} ms fixed + {row['per_transition_us']:.1f} us/transition "
                 f"(rms residual {row['residual_ms']:.1f} ms; horizons {row['horizons']})")
@@ -765,9 +772,10 @@ def summary(row: dict) -> str:
 
 
 def critic_cost_rows(steps: int, benchmarks=("cheetah_dir", "ant_dir"), preset: str = "quick",
-                     **sizes) -> list[dict]:
+                     strong: str | None = "strong", **sizes) -> list[dict]:
     """Rows 8 (the module docstring): per benchmark the quick critic step's kernels and its
-    fixed-cost fit, then the second benchmark's per-transition cost over the first's."""
+    fixed-cost fit, then the second benchmark's per-transition cost over the first's, then
+    (``strong``) the fixed-cost fit of that preset's critic step on independent transitions."""
     from kshot_paper import critic_cost
     from kshot_paper.trainer import KShotTrainer
 
@@ -780,6 +788,9 @@ def critic_cost_rows(steps: int, benchmarks=("cheetah_dir", "ant_dir"), preset: 
         rows.append(fits[benchmark])
     first = benchmarks[0]
     rows += [critic_cost.fixed_cost_verdict(fits, first, b) for b in benchmarks[1:]]
+    if strong is not None:
+        rows += [critic_cost.transition_fixed_cost_row(b, strong, 2 * steps, **sizes)
+                 for b in benchmarks]
     return rows
 
 

@@ -124,6 +124,43 @@ def fixed_cost_row(benchmark: str, steps: int = 12, preset: str = "quick",
             "median_transitions_at_preset": float(np.median([a for a, _ in points[:steps]]))}
 
 
+def transition_fixed_cost_row(benchmark: str, preset: str = "strong", steps: int = 24,
+                              cuts=(1, 2, 4), **sizes) -> dict:
+    """``critic_fixed_cost/<benchmark>/<preset>`` for a preset whose critic steps draw
+    ``batch_transitions`` independent transitions (the strong one): its update loop's critic
+    steps (a fresh encoding every ``encoder_every``) timed one by one at that batch and at
+    batch // c for each further ``cut`` c, after a short warm-up iteration fills D."""
+    from kshot_paper.bench import Stopwatch, trainer_config
+    from kshot_paper.trainer import KShotTrainer
+
+    cfg = trainer_config(benchmark, preset, **sizes)
+    base = cfg["batch_transitions"]
+    if not base:
+        raise ValueError(f"{benchmark} {preset}: batch_transitions is 0 (whole sequences); "
+                         "fixed_cost_row fits those over horizons")
+    if not cuts or cuts[0] != 1 or any(c < 1 for c in cuts):
+        raise ValueError(f"cuts={cuts!r}: the first must be 1 (the preset's own batch), the "
+                         "rest integers >= 1")
+    trainer = KShotTrainer({**cfg, "critic_updates": 2, "replay_meta_updates": 1})
+    trainer.iterate()
+    every, points = cfg["encoder_every"], []
+    for n in [max(1, base // c) for c in cuts]:
+        trainer.cfg["batch_transitions"] = n
+        trainer.transition_updates(False)
+        for u in range(steps):
+            with Stopwatch() as watch:
+                trainer.transition_updates(False, reuse=u % every > 0)
+            points.append((n, watch.cpu))
+    trainer.cfg["batch_transitions"] = base
+    fit = fit_fixed_cost(points, f"{benchmark} {preset}")
+    at = fit["fixed_ms"] + fit["per_transition_us"] * base / 1e3
+    return {"row": f"critic_fixed_cost/{benchmark}/{preset}", "batches": sorted({n for n, _ in
+                                                                                 points}),
+            "points": [[int(a), float(b)] for a, b in points], **fit,
+            "median_transitions_at_preset": float(base),
+            "fixed_share_at_preset": fit["fixed_ms"] / at}
+
+
 def fit_fixed_cost(points, what: str = "the timed steps") -> dict:
     """Least squares of seconds on transitions, ``t = fixed + slope · n``, over ``points``
     ``[(n, t), ...]``: ``fixed_ms``, ``per_transition_us`` and the fit's root-mean-square

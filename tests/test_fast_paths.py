@@ -527,10 +527,20 @@ def test_bench_critic_cost_rows_split_the_step_and_fit_its_fixed_cost():
     from the three horizons."""
     from kshot_paper.bench import TARGETS, critic_cost_rows, summary, verdict
 
-    rows = {r["row"]: r for r in critic_cost_rows(3, preset="smoke")}
+    small = {"horizon": 20, "hidden": (32, 32), "context_dim": 16, "embed_dim": 16,
+             "n_eval_tasks": 2, "max_env_steps": None}
+    rows = {r["row"]: r for r in critic_cost_rows(3, preset="smoke", **small)}
     assert list(rows) == ["critic_kernels/cheetah_dir", "critic_fixed_cost/cheetah_dir",
                           "critic_kernels/ant_dir", "critic_fixed_cost/ant_dir",
-                          "critic_fixed_cost/ant_dir_vs_cheetah_dir"]
+                          "critic_fixed_cost/ant_dir_vs_cheetah_dir",
+                          "critic_fixed_cost/cheetah_dir/strong",
+                          "critic_fixed_cost/ant_dir/strong"]
+    for bench in ("cheetah_dir", "ant_dir"):
+        fit = rows[f"critic_fixed_cost/{bench}/strong"]
+        assert fit["batches"] == [64, 128, 256] and len(fit["points"]) == 18
+        at_256 = fit["fixed_ms"] + fit["per_transition_us"] * 256 / 1e3  # the fit, at the batch
+        assert fit["fixed_share_at_preset"] == pytest.approx(fit["fixed_ms"] / at_256)
+        assert "transition step" in summary(fit)
     for bench in ("cheetah_dir", "ant_dir"):
         k = rows[f"critic_kernels/{bench}"]
         assert sum(k["share"].values()) == pytest.approx(1.0)
