@@ -166,7 +166,7 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
     fig, axes = plt.subplots(len(rows), len(picks), figsize=(3.4 * len(picks), 2.6 * len(rows)),
                              squeeze=False, sharex=True, sharey=True)
     keys = [key if key in rec.behaviour else max(rec.behaviour, key=int) for _, rec in rows]
-    same = len(set(keys)) == 1  # else each row says its evaluation's env steps
+    same = len({int(k) // 1000 for k in keys}) == 1  # else each row says its evaluation's env steps
     for r, (label, rec) in enumerate(rows):
         ev = rec.behaviour[keys[r]]
         if not same:
