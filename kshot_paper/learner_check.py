@@ -453,11 +453,19 @@ def _rung_curves(recs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 FIGURE_KEYS = {"batch_transitions", "critic_updates", "replay_meta_updates"}
 
 
+def _strong_and_critic_form(key: tuple, benchmark: str) -> bool:
+    """The strong preset's rung, alone or with its critics' form changed (LayerNorm, DroQ's
+    dropout): the rungs the figure draws beside the batch and ratio ones."""
+    strong = set(strong_key(benchmark))
+    return strong <= set(key) and {k for k, _ in set(key) - strong} <= {
+        "critic_layer_norm", "critic_dropout"}
+
+
 def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
                   long_records: Path = Path("records/long"), figures_dir="figures"):
     """``figures/learner_check.png``: per benchmark, the mean test return over its seeds of
     every rung that changes only the batch or the update ratio, and of the strong preset's
-    oracle (band: the seeds' range, n in
+    oracle, alone or with its critics' form changed (band: the seeds' range, n in
     the legend), the reference dashed, PEARL's own 5-seed mean ± std as a grey band, over the
     first 100 k env steps."""
     import matplotlib.pyplot as plt
@@ -477,7 +485,7 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
         for rec in recs:
             key = rung_key(rec, base)
             if (key[:1] == (("reference", "sac"),) or {k for k, _ in key} <= FIGURE_KEYS
-                    or key == strong_key(bench)):
+                    or _strong_and_critic_form(key, bench)):
                 groups.setdefault(key, []).append(rec)
         colours = iter(plt.get_cmap("tab10").colors)
         for key in sorted(groups, key=lambda k: (k[:1] == (("reference", "sac"),), k)):

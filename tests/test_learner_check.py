@@ -213,3 +213,15 @@ def test_the_ladder_counts_gradient_steps_per_env_step_that_the_run_made():
     assert _env_steps_per_iteration(Rec()) == 700
     Rec.metrics = Rec.metrics.iloc[:0]
     assert _env_steps_per_iteration(Rec()) == 1200  # no iterations logged: the nominal count
+
+
+def test_the_ladder_figure_draws_the_strong_rung_with_its_critics_form_changed_only():
+    from kshot_paper.learner_check import _strong_and_critic_form, strong_key
+
+    strong = strong_key()
+    assert _strong_and_critic_form(strong, "cheetah_dir")
+    droq = tuple(sorted({*strong, ("critic_dropout", 0.01), ("critic_layer_norm", True)}))
+    assert _strong_and_critic_form(droq, "cheetah_dir")
+    wider = tuple(sorted({*strong, ("hidden", (300, 300, 300))}))
+    assert not _strong_and_critic_form(wider, "cheetah_dir")
+    assert not _strong_and_critic_form((("critic_layer_norm", True),), "cheetah_dir")
