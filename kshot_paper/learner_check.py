@@ -487,7 +487,8 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
             if (key[:1] == (("reference", "sac"),) or {k for k, _ in key} <= FIGURE_KEYS
                     or _strong_and_critic_form(key, bench)):
                 groups.setdefault(key, []).append(rec)
-        colours = iter(plt.get_cmap("tab10").colors)
+        # tab10 without its grey, which is PEARL's
+        colours = iter(c for i, c in enumerate(plt.get_cmap("tab10").colors) if i != 7)
         for key in sorted(groups, key=lambda k: (k[:1] == (("reference", "sac"),), k)):
             x, mean, lo, hi = _rung_curves(groups[key])
             keep = x <= 101_000
