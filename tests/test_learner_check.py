@@ -144,9 +144,9 @@ def test_the_docs_command_rewrites_only_the_marked_tables(tmp_path, monkeypatch)
     assert "| ant_dir oracle |" in doc.read_text()
 
 
-@pytest.mark.parametrize("benchmark, method", [("cheetah_dir", "oracle"), ("cheetah_dir", "kshot"),
-                                               ("cheetah_dir", "none"), ("ant_dir", "oracle")])
-def test_the_docs_hold_the_ladder_tables_the_records_give(benchmark, method):
+@pytest.mark.parametrize("benchmark", ["cheetah_dir", "ant_dir"])
+@pytest.mark.parametrize("method", ["oracle", "kshot", "none"])
+def test_the_docs_hold_the_ladder_tables_the_records_give(method, benchmark):
     """docs/learner.md shows `python -m kshot_paper.learner_check table` as the committed
     records give it: commit a probe's record with the table it changes."""
     from pathlib import Path
