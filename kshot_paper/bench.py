@@ -394,17 +394,15 @@ def critic_step_flops(trainer) -> tuple[float, float]:
     from torch.profiler import ProfilerActivity, profile
     from torch.utils.flop_counter import FlopCounterMode
 
+    from kshot_paper.critic_cost import lstm_flops
+
     state = copy.deepcopy(trainer.state_dict())
     with FlopCounterMode(display=False) as counter:
         batch, ctx_all = trainer.replay_batch()
         trainer.critic_update(batch, ctx_all)
     trainer.load_state_dict(copy.deepcopy(state))
     flops = float(counter.get_total_flops())
-    if not trainer.oracle:
-        lstm = trainer.encoder.lstm
-        rows = batch["obs"].shape[0] * batch["obs"].shape[1]
-        per_row = 2 * 4 * lstm.hidden_size * (lstm.input_size + lstm.hidden_size)
-        flops += 3 * rows * per_row  # forward, and the backward's two products
+    flops += lstm_flops(trainer, batch)  # the fused LSTM kernel the counter does not see
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         batch, ctx_all = trainer.replay_batch()
         trainer.critic_update(batch, ctx_all)

@@ -94,6 +94,14 @@ def kernels_row(trainer, benchmark: str, steps: int = 10, top: int = 8) -> dict:
             "slowest_shapes": shapes}
 
 
+def _check_cuts(cuts, what: str) -> None:
+    """ValueError unless ``cuts`` starts at 1 (the preset's own ``what``, at which the fits are
+    read) and holds integers >= 1."""
+    if not cuts or cuts[0] != 1 or any(c < 1 for c in cuts):
+        raise ValueError(f"cuts={cuts!r}: the first must be 1 (the preset's own {what}), the "
+                         "rest integers >= 1")
+
+
 def fixed_cost_row(benchmark: str, steps: int = 12, preset: str = "quick",
                    cuts=(1, 2, 4), **sizes) -> dict:
     """``critic_fixed_cost/<benchmark>`` (the module docstring): the preset's trainer at its
@@ -103,9 +111,7 @@ def fixed_cost_row(benchmark: str, steps: int = 12, preset: str = "quick",
     from kshot_paper.bench import Stopwatch, trainer_config
     from kshot_paper.trainer import KShotTrainer
 
-    if not cuts or cuts[0] != 1 or any(c < 1 for c in cuts):
-        raise ValueError(f"cuts={cuts!r}: the first must be 1 (the preset's own horizon, "
-                         "whose batches the verdict compares at), the rest integers >= 1")
+    _check_cuts(cuts, "horizon")
     base = trainer_config(benchmark, preset, **sizes)["horizon"]
     horizons = [max(1, base // c) for c in cuts]
     points = []
@@ -138,9 +144,7 @@ def transition_fixed_cost_row(benchmark: str, preset: str = "strong", steps: int
     if not base:
         raise ValueError(f"{benchmark} {preset}: batch_transitions is 0 (whole sequences); "
                          "fixed_cost_row fits those over horizons")
-    if not cuts or cuts[0] != 1 or any(c < 1 for c in cuts):
-        raise ValueError(f"cuts={cuts!r}: the first must be 1 (the preset's own batch), the "
-                         "rest integers >= 1")
+    _check_cuts(cuts, "batch")
     trainer = KShotTrainer({**cfg, "critic_updates": 2, "replay_meta_updates": 1})
     trainer.iterate()
     every, points = cfg["encoder_every"], []

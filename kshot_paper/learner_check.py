@@ -349,11 +349,10 @@ def ladder(benchmark: str, probes: Path = PROBES, long_records: Path = Path("rec
     import pandas as pd
 
     from kshot_paper.budgets import at_steps
-    from kshot_paper.config import resolved_config
     from kshot_paper.records import load_records, takes_a_step, unique_configs
 
-    named = [benchmark, "long"] + ([method] if method in ("oracle", "random") else [])
-    base = resolved_config(named, {"adaptation": "none"} if method == "none" else {})
+    base = _base_config(benchmark, "kshot" if method == "none" else method,
+                        "reparam" if method == "kshot" else "none")
     match = {"method": "oracle" if method == "oracle" else "kshot"}
     recs = [r for r in load_records(Path(long_records) / benchmark, **match)
             if r.config.get("adaptation") == base["adaptation"]]
@@ -470,14 +469,13 @@ def ladder_figure(benchmarks=("cheetah_dir", "ant_dir"), probes: Path = PROBES,
     first 100 k env steps."""
     import matplotlib.pyplot as plt
 
-    from kshot_paper.config import resolved_config
     from kshot_paper.plots import save
     from kshot_paper.records import load_records
 
     fig, axes = plt.subplots(1, len(benchmarks), figsize=(7.6 * len(benchmarks), 5.2),
                              squeeze=False)
     for ax, bench in zip(axes[0], benchmarks, strict=True):
-        base = resolved_config([bench, "long", "oracle"])
+        base = _base_config(bench, "oracle", "none")
         recs = [r for r in load_records(Path(long_records) / bench, method="oracle")]
         recs += [r for r in load_records(Path(probes) / bench)
                  if "algo" in r.config or r.config.get("method") == "oracle"]
