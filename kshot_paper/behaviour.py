@@ -125,6 +125,60 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
             "test_sign": float(np.mean(np.sign(test) == sign))}
 
 
+def measures_table(records, benchmark: str, steps: str | None = None):
+    """:func:`measures` per method, the seed the unit: one value per seed (its evaluation at
+    ``steps`` env steps, default its last kept one), then per method the mean over the seeds,
+    the 95 % t interval of that mean (for a fraction, cut to [0, 1]) and n. Methods in the
+    records' order; records without ``behaviour.json`` are left out. Columns: ``method``,
+    ``n``, and per measure ``<measure>`` (the mean), ``<measure>_low``, ``<measure>_high``
+    and ``<measure>_seeds`` (seed: value)."""
+    import pandas as pd
+
+    from kshot_paper.effects import t_interval
+
+    check_benchmark(benchmark)
+    per_method: dict[str, list[tuple[int, dict]]] = {}
+    for rec in records:
+        if not rec.behaviour:
+            continue
+        key = steps if steps is not None else max(rec.behaviour, key=int)
+        if key not in rec.behaviour:
+            raise ValueError(f"{rec.path} kept no evaluation at {key} env steps; it kept "
+                             f"{sorted(rec.behaviour, key=int)}")
+        per_method.setdefault(rec.label, []).append(
+            (rec.config.get("seed"), measures(benchmark, rec.behaviour[key])))
+    rows = []
+    for label, seeds in per_method.items():
+        row = {"method": label, "n": len(seeds)}
+        for name in seeds[0][1]:
+            values = np.array([m[name] for _, m in seeds], float)
+            row[name] = float(values.mean())
+            low, high = t_interval(values)
+            if name.endswith("_sign"):  # a fraction: its interval stays inside [0, 1]
+                low, high = max(low, 0.0), min(high, 1.0)
+            row[f"{name}_low"], row[f"{name}_high"] = low, high
+            row[f"{name}_seeds"] = {s: round(float(m[name]), 3) for s, m in seeds}
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def measures_markdown(table) -> str:
+    """:func:`measures_table` as a markdown table: each measure as ``mean [low, high]`` (the
+    seed-level 95 % t interval; a mean alone for one seed), with n."""
+    names = [c for c in table.columns
+             if c not in ("method", "n") and not c.endswith(("_low", "_high", "_seeds"))]
+    head = ["method", "n (seeds)", *(f"{n} (95 % t interval)" for n in names)]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for row in table.to_dict("records"):
+        cells = []
+        for n in names:
+            low, high = row[f"{n}_low"], row[f"{n}_high"]
+            cells.append(f"{row[n]:.2f}" if np.isnan(low) else
+                         f"{row[n]:.2f} [{low:.2f}, {high:.2f}]")
+        lines.append(f"| {row['method']} | {row['n']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def reevaluate(run_dir, record_dir=None, n_eval_tasks: int | None = None) -> tuple[str, dict]:
     """One new evaluation of a run's checkpoint, as :func:`evaluation_measures` plus
     ``reevaluated``: the code that ran it and the returns it gave (``test/return``, and
@@ -168,17 +222,48 @@ def add_to_record(record_dir, steps: str, evaluation: dict) -> Path:
     return path
 
 
+def print_table(folder: Path, steps: str | None = None) -> None:
+    """The measures table (markdown) of the records under ``folder``, one benchmark's."""
+    from kshot_paper.records import load_records
+
+    recs = [r for r in load_records(folder) if r.behaviour]
+    if not recs:
+        raise ValueError(f"no COMPLETED record with {ARTIFACT} under {folder}")
+    benchmark = recs[0].config["benchmark"]
+    print(measures_markdown(measures_table(recs, benchmark, steps)))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m kshot_paper.behaviour",
         description="Evaluate a run's checkpoint once more and keep what its trials and test "
-                    "episodes did, in its record's behaviour.json")
-    ap.add_argument("run_dir", type=Path, help="the folder that holds the run's checkpoint.pt")
-    ap.add_argument("record_dir", type=Path,
+                    "episodes did, in its record's behaviour.json; or, with --table, print "
+                    "the measures per method of a benchmark's records")
+    ap.add_argument("run_dir", type=Path, nargs="?",
+                    help="the folder that holds the run's checkpoint.pt")
+    ap.add_argument("record_dir", type=Path, nargs="?",
                     help="the run's published record (its config must be the checkpoint's)")
     ap.add_argument("--tasks", type=int, default=None,
                     help="evaluation tasks (default: the run's n_eval_tasks)")
+    ap.add_argument("--table", type=Path, metavar="FOLDER",
+                    help="print the measures table of the records under FOLDER (one "
+                         "benchmark's) and evaluate nothing")
+    ap.add_argument("--steps", default=None,
+                    help="with --table: the evaluation, by its env steps (default each "
+                         "record's last)")
     args = ap.parse_args(argv)
+    if args.table is not None:
+        if args.run_dir is not None:
+            ap.error("--table takes no RUN_DIR or RECORD_DIR")
+        if not args.table.is_dir():
+            ap.error(f"--table {args.table} is not a folder")
+        try:
+            print_table(args.table, args.steps)
+        except ValueError as err:
+            ap.error(str(err))
+        return 0
+    if args.run_dir is None or args.record_dir is None:
+        ap.error("give RUN_DIR and RECORD_DIR (or --table FOLDER)")
     if args.tasks is not None and args.tasks < 1:
         ap.error(f"--tasks must be ≥ 1, got {args.tasks}")
     steps, evaluation = reevaluate(args.run_dir, args.record_dir, args.tasks)

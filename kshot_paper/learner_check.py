@@ -537,10 +537,10 @@ def on_strong_schedule(rec, benchmark: str, bases: dict | None = None) -> bool:
 
 def behaviour_figure(probes: Path = PROBES, figures_dir="figures",
                      benchmarks=("cheetah_dir", "ant_dir")) -> list[Path]:
-    """``figures/behaviour_<benchmark>_strong.png``: what the K trials and the test episode of
-    the strong preset's learners do, per seed (rows: K-shot at each step size it was trained
-    with, context only, then the oracle), from the records' ``behaviour.json``; for each of
-    ``benchmarks`` that has such records."""
+    """``figures/learner_check_behaviour_<benchmark>.png``: what the K trials and the test
+    episode of the strong preset's learners do, per seed (rows: K-shot at each step size it
+    was trained with, context only, then the oracle), from the records' ``behaviour.json``;
+    for each of ``benchmarks`` that has such records."""
     import matplotlib.pyplot as plt
 
     from kshot_paper.plots import behaviour_figure as draw
@@ -566,7 +566,7 @@ def behaviour_figure(probes: Path = PROBES, figures_dir="figures",
                 rows[f"{what}, seed {rec.config['seed']}"] = rec
         if rows:
             fig = draw(rows, benchmark, n_tasks=2)
-            paths += save(fig, f"behaviour_{benchmark}_strong", figures_dir)
+            paths += save(fig, f"learner_check_behaviour_{benchmark}", figures_dir)
             plt.close(fig)
     if not paths:
         raise ValueError(f"no strong-preset record with behaviour.json under {probes} for "
@@ -593,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
                          "records")
     doc.add_argument("--file", type=Path, default=Path("docs/learner.md"))
     fig = sub.add_parser("figure", help="draw figures/learner_check.png and "
-                         "behaviour_cheetah_dir_strong.png from the records")
+                         "learner_check_behaviour_<benchmark>.png from the records")
     fig.add_argument("--benchmarks", nargs="+", default=["cheetah_dir", "ant_dir"],
                      choices=list(MUJOCO))
     args = ap.parse_args(argv)

@@ -26,7 +26,7 @@ import seaborn as sns
 from matplotlib.patches import Circle, Polygon
 
 from kshot_paper.envs.nav2d import CORNERS, ZERO_AREA_RADIUS
-from kshot_paper.records import METHOD_LABELS, Record, by_step_size, curves
+from kshot_paper.records import METHOD_LABELS, Record, by_step_size, curves, off_preset_step_size
 
 TRIAL_COLOURS = sns.color_palette("Set2", 8)
 # one colour per method in every figure
@@ -201,6 +201,27 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
     height = fig.get_size_inches()[1]  # the legend and the title keep their inches
     fig.tight_layout(rect=(0, 0.45 / height, 1, 1 - 0.35 / height))
     return fig
+
+
+#: the behaviour figure's rows (config ``method``, ``adaptation``): the method, context only
+#: and the told-task reference
+BEHAVIOUR_METHODS = (("kshot", "reparam"), ("kshot", "none"), ("oracle", "none"))
+
+
+def behaviour_rows(records: list[Record]) -> dict[str, Record]:
+    """The behaviour figure's rows from one benchmark's records: for each of
+    :data:`BEHAVIOUR_METHODS`, its lowest seed at the preset's step size that kept
+    ``behaviour.json``, labelled with the method and the seed."""
+    rows = {}
+    for key in BEHAVIOUR_METHODS:
+        mine = [r for r in records if r.behaviour
+                and (r.config.get("method"), r.config.get("adaptation")) == key
+                and r.config.get("outer_estimator", "critic") == "critic"
+                and off_preset_step_size(r.config) is None]
+        if mine:
+            rec = min(mine, key=lambda r: r.config.get("seed", 0))
+            rows[f"{rec.label}, seed {rec.config.get('seed')}"] = rec
+    return rows
 
 
 def fig4_benchmark(records: list[Record], benchmark: str):
@@ -417,6 +438,11 @@ def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
         suffix = f"_{preset}" if preset in ("long", "strong") else ""
         written += save(fig4_benchmark(records, benchmark), f"fig4_{benchmark}{suffix}",
                         figures_dir)
+        rows = behaviour_rows(records)
+        if rows:
+            written += save(behaviour_figure(rows, benchmark,
+                                             n_tasks=4 if benchmark == "cheetah_vel" else 2),
+                            f"behaviour_{benchmark}{suffix}", figures_dir)
     plt.close("all")
     return written
 

@@ -147,6 +147,85 @@ def test_velocity_measures_correlate_the_trials_with_the_target_and_score_the_te
     assert np.isnan(m["trial_corr"])
 
 
+def _direction_record(method, adaptation, seed, test_signs, steps="96000"):
+    """A cheetah_dir record whose final evaluation's two trials go + and − on every task and
+    whose test episodes go the task's way on the tasks ``test_signs`` marks 1."""
+    import pandas as pd
+
+    from kshot_paper.records import Record
+
+    tasks = [{"direction": 1 if i % 2 == 0 else -1} for i in range(len(test_signs))]
+    one = np.ones(6)
+    v = [[one, -one, one * t["direction"] * (1 if ok else -1)]
+         for t, ok in zip(tasks, test_signs, strict=True)]
+    config = {"benchmark": "cheetah_dir", "method": method, "adaptation": adaptation,
+              "seed": seed, "preset": "quick", "inner_lr": 0.1, "trials": 2, "horizon": 6}
+    return Record(Path(f"{method}{adaptation}{seed}"), config, {}, "COMPLETED",
+                  pd.DataFrame(columns=["name", "step", "value"]), None,
+                  {steps: _evaluation(tasks, v)})
+
+
+def test_the_measures_table_takes_one_value_per_seed_then_a_t_interval_over_seeds():
+    from scipy import stats
+
+    from kshot_paper.records import Record
+
+    recs = [_direction_record("kshot", "reparam", s, ok) for s, ok in
+            ((1, [1, 1, 1, 1]), (2, [1, 1, 0, 0]), (3, [1, 1, 1, 0]))]
+    recs += [_direction_record("kshot", "none", 1, [0, 1, 0, 1]),
+             Record(Path("no-behaviour"), {"method": "oracle", "adaptation": "none"}, {},
+                    "COMPLETED", None, None)]
+    table = behaviour.measures_table(recs, "cheetah_dir").set_index("method")
+    assert list(table.index) == ["K-shot (reparam, eq. 17)", "context only (no adaptation)"]
+    method = table.loc["K-shot (reparam, eq. 17)"]
+    assert method["n"] == 3 and method["trial_sign"] == 0.5  # one of two trials, every seed
+    values = np.array([1.0, 0.5, 0.75])  # each seed's test_sign
+    half = stats.t.ppf(0.975, 2) * values.std(ddof=1) / np.sqrt(3)
+    assert method["test_sign"] == pytest.approx(0.75)
+    assert method["test_sign_low"] == pytest.approx(0.75 - half)
+    assert method["test_sign_high"] == 1.0  # 0.75 + half is past 1: a fraction's interval stops
+    assert method["test_sign_seeds"] == {1: 1.0, 2: 0.5, 3: 0.75}
+    one = table.loc["context only (no adaptation)"]
+    assert one["n"] == 1 and np.isnan(one["test_sign_low"])  # no interval from one seed
+    text = behaviour.measures_markdown(table.reset_index())
+    assert "| K-shot (reparam, eq. 17) | 3 | 0.50 [0.50, 0.50] | 0.75 [" in text
+    assert "| context only (no adaptation) | 1 | 0.50 | 0.50 |" in text
+    with pytest.raises(ValueError, match="kept no evaluation at 50000 env steps"):
+        behaviour.measures_table(recs, "cheetah_dir", steps="50000")
+    with pytest.raises(ValueError, match="benchmark='nav2d'"):
+        behaviour.measures_table(recs, "nav2d")
+
+
+def test_a_mujoco_benchmarks_figures_include_its_behaviour_from_the_lowest_seed(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from kshot_paper import plots
+
+    recs = [_direction_record("kshot", "reparam", s, [1, 1]) for s in (2, 1)]
+    recs += [_direction_record("kshot", "none", 1, [1, 0]),
+             _direction_record("kshot", "score", 1, [1, 1])]  # not a row of the figure
+    rows = plots.behaviour_rows(recs)
+    assert list(rows) == ["K-shot (reparam, eq. 17), seed 1", "context only (no adaptation), "
+                          "seed 1"]
+    assert rows["K-shot (reparam, eq. 17), seed 1"] is recs[1]
+    for rec in recs:  # draw_figures reads the learning curves too
+        rec.metrics = pd_metrics()
+    names = {p.name for p in plots.draw_figures("cheetah_dir", recs, tmp_path)}
+    assert {"fig4_cheetah_dir.png", "behaviour_cheetah_dir.png"} <= names
+    for rec in recs:
+        rec.behaviour = None
+    names = {p.name for p in plots.draw_figures("cheetah_dir", recs, tmp_path / "none")}
+    assert "behaviour_cheetah_dir.png" not in names and "fig4_cheetah_dir.png" in names
+
+
+def pd_metrics():
+    import pandas as pd
+
+    return pd.DataFrame({"name": ["test/return"] * 3, "step": [1000, 2000, 3000],
+                         "value": [1.0, 2.0, 3.0]})
+
+
 @pytest.mark.parametrize("benchmark", ["cheetah_dir", "cheetah_vel"])
 def test_the_behaviour_figure_draws_a_row_per_method_and_a_panel_per_task(benchmark, tmp_path):
     from pathlib import Path
@@ -231,3 +310,19 @@ def test_a_record_of_another_config_is_refused_before_evaluating(tmp_path):
 
     with pytest.raises(ValueError, match="may change only"):
         load_trainer(run_dir, hidden=[8])
+
+
+def test_the_table_command_prints_each_methods_measures_and_refuses_a_folder_without_any(
+        tmp_path, capsys):
+    folder = Path(__file__).resolve().parents[1] / "records" / "probes" / "learner" / "ant_dir"
+    assert behaviour.main(["--table", str(folder)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("| method | n (seeds) | trial_sign (95 % t interval) |")
+    assert "| oracle (true task) | 2 |" in out
+    for argv, said in ((["--table", str(tmp_path)], "no COMPLETED record with behaviour.json"),
+                       (["--table", str(tmp_path / "absent")], "is not a folder"),
+                       (["--table", str(folder), "run"], "takes no RUN_DIR"),
+                       ([], "give RUN_DIR and RECORD_DIR")):
+        with pytest.raises(SystemExit) as exit_:
+            behaviour.main(argv)
+        assert exit_.value.code == 2 and said in capsys.readouterr().err

@@ -184,7 +184,7 @@ def test_the_behaviour_figure_has_a_row_per_strong_learner_and_says_when_none(tm
     from kshot_paper import learner_check as lc
 
     paths = lc.behaviour_figure(figures_dir=tmp_path)
-    assert paths[0].name == "behaviour_cheetah_dir_strong.png"
+    assert paths[0].name == "learner_check_behaviour_cheetah_dir.png"
     with Image.open(paths[0]) as im:
         assert im.size[1] > im.size[0]  # one row per learner and seed: taller than wide
     strong = [p for p in (lc.PROBES / "cheetah_dir").iterdir()
