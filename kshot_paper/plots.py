@@ -26,7 +26,14 @@ import seaborn as sns
 from matplotlib.patches import Circle, Polygon
 
 from kshot_paper.envs.nav2d import CORNERS, ZERO_AREA_RADIUS
-from kshot_paper.records import METHOD_LABELS, Record, by_step_size, curves, off_preset_step_size
+from kshot_paper.records import (
+    METHOD_LABELS,
+    SHORT_LABELS,
+    Record,
+    by_step_size,
+    curves,
+    off_preset_step_size,
+)
 
 TRIAL_COLOURS = sns.color_palette("Set2", 8)
 # one colour per method in every figure
@@ -147,6 +154,11 @@ def _behaviour_tasks(benchmark: str, tasks: list[dict], n: int) -> list[int]:
     return out[:n]
 
 
+def _steps_said(steps: int) -> str:
+    """Env steps as the figures say them: in thousands from 1,000 on ("96 k"), else whole."""
+    return f"{steps // 1000} k" if steps >= 1000 else str(steps)
+
+
 def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | None = None,
                      n_tasks: int = 4):
     """Fig. 3's view on MuJoCo: one row per method (``records``: label → record), one panel
@@ -170,7 +182,7 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
     for r, (label, rec) in enumerate(rows):
         ev = rec.behaviour[keys[r]]
         if not same:
-            label = f"{label}, {int(keys[r]) // 1000} k"
+            label = f"{label}, {_steps_said(int(keys[r]))}"
         v = bh.decode(ev["x_velocity"])
         for c, i in enumerate(picks):
             ax, task = axes[r, c], ev["tasks"][i]
@@ -195,7 +207,8 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
                frameon=False, bbox_to_anchor=(0.5, -0.02))
-    when = f"evaluation at {int(key) // 1000} k env steps" if same else "env steps per row"
+    when = (f"evaluation at {_steps_said(int(key))} env steps" if same
+            else "env steps per row")
     fig.suptitle(f"{benchmark}: what the K trials and the test episode do ({when})",
                  fontsize=10)
     height = fig.get_size_inches()[1]  # the legend and the title keep their inches
@@ -211,7 +224,7 @@ BEHAVIOUR_METHODS = (("kshot", "reparam"), ("kshot", "none"), ("oracle", "none")
 def behaviour_rows(records: list[Record]) -> dict[str, Record]:
     """The behaviour figure's rows from one benchmark's records: for each of
     :data:`BEHAVIOUR_METHODS`, its lowest seed at the preset's step size that kept
-    ``behaviour.json``, labelled with the method and the seed."""
+    ``behaviour.json``, labelled with the method's short name and the seed."""
     rows = {}
     for key in BEHAVIOUR_METHODS:
         mine = [r for r in records if r.behaviour
@@ -220,7 +233,7 @@ def behaviour_rows(records: list[Record]) -> dict[str, Record]:
                 and off_preset_step_size(r.config) is None]
         if mine:
             rec = min(mine, key=lambda r: r.config.get("seed", 0))
-            rows[f"{rec.label}, seed {rec.config.get('seed')}"] = rec
+            rows[f"{SHORT_LABELS[key]}, seed {rec.config.get('seed')}"] = rec
     return rows
 
 

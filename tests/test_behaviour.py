@@ -206,9 +206,8 @@ def test_a_mujoco_benchmarks_figures_include_its_behaviour_from_the_lowest_seed(
     recs += [_direction_record("kshot", "none", 1, [1, 0]),
              _direction_record("kshot", "score", 1, [1, 1])]  # not a row of the figure
     rows = plots.behaviour_rows(recs)
-    assert list(rows) == ["K-shot (reparam, eq. 17), seed 1", "context only (no adaptation), "
-                          "seed 1"]
-    assert rows["K-shot (reparam, eq. 17), seed 1"] is recs[1]
+    assert list(rows) == ["K-shot (eq. 17), seed 1", "context only, seed 1"]
+    assert rows["K-shot (eq. 17), seed 1"] is recs[1]
     for rec in recs:  # draw_figures reads the learning curves too
         rec.metrics = pd_metrics()
     names = {p.name for p in plots.draw_figures("cheetah_dir", recs, tmp_path)}
