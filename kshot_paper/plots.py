@@ -347,7 +347,8 @@ def adaptation_effect_figure(effects_df, budgets: dict[str, str] | None = None):
                 ax.set_ylabel(bench + (f"\n{budget}" if budget else ""), rotation=0,
                               ha="right", va="center", fontsize=9)
             if row.empty:  # e.g. context only has no step size: nothing to compare
-                ax.set_title(head + "no records", fontsize=7.5)
+                ax.set_title(head + ("not compared: context only has no step size"
+                                     if "β" in bench else "no records"), fontsize=7.5)
                 ax.set_xticks([])
                 ax.set_yticks([])
                 for side in ax.spines.values():

@@ -325,3 +325,18 @@ def test_the_table_command_prints_each_methods_measures_and_refuses_a_folder_wit
         with pytest.raises(SystemExit) as exit_:
             behaviour.main(argv)
         assert exit_.value.code == 2 and said in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("benchmark", behaviour.BENCHMARKS)
+def test_the_docs_measures_tables_are_the_ones_the_quick_records_give(benchmark):
+    from kshot_paper.records import load_records
+
+    root = Path(__file__).resolve().parents[1]
+    recs = [r for r in load_records(root / "records" / "quick" / benchmark) if r.behaviour]
+    if not recs:
+        pytest.skip(f"no quick {benchmark} record keeps behaviour.json")
+    table = behaviour.measures_markdown(behaviour.measures_table(recs, benchmark))
+    mark = f"<!-- behaviour:quick/{benchmark} -->\n"
+    assert mark + table + "\n" in (root / "docs" / "results.md").read_text(), (
+        f"docs/results.md's measures of {benchmark} differ from the records: paste the output "
+        f"of `python -m kshot_paper.behaviour --table records/quick/{benchmark}` after {mark}")

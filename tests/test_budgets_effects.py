@@ -216,6 +216,8 @@ def test_runs_at_another_step_size_get_their_own_effect_row_and_theta_line():
     assert list(df["mean"]) == pytest.approx([1.0, 4.0, -7.0])  # never pooled across β
     only_old = effects.adaptation_effects(recs[1:], last=1)
     assert list(only_old.benchmark) == ["cheetah_dir, β = 0.1"]
+    fig = plots.adaptation_effect_figure(df)  # the off-preset row's empty panel says why
+    assert fig.axes[3].get_title() == "not compared: context only has no step size"
 
     fig = plots.fig4_long({"cheetah_dir": recs})
     theta = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":"]
