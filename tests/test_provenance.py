@@ -2,9 +2,9 @@
 
 Two groups are older than that rule and are listed here by name, so a new record cannot join
 them unnoticed: the quick records and two nav2d probes were trained before records named their
-commit; six long records name commits that never reached main: the four random ones were
-rerun from main, the old copies kept under ``records/not_on_main/``, and the README names the
-two left.
+commit; six long records name commits that never reached main and are kept under
+``records/not_on_main/`` (the four random ones were rerun from main; the two at β = 0.1, a
+step size off the long preset, were not).
 """
 
 import json
@@ -19,17 +19,16 @@ RECORDS = ROOT / "records"
 #: trained before ``run.info["code"]`` existed
 NO_COMMIT = {"quick/nav2d", "quick/cheetah_dir", "quick/cheetah_vel", "quick/ant_dir",
              "probes/nav2d/twin_check_s3", "probes/nav2d/twin_fh_clock_s1"}
-#: trained at commits that are not on main (their code cannot be checked out); kept where a
-#: table still shows them, or under ``not_on_main/`` once rerun from main
-NOT_ON_MAIN = {"long/cheetah_dir/kshot_seed1_inner_lr-0.1",
-               "long/cheetah_vel/kshot_seed1_inner_lr-0.1",
-               *(f"not_on_main/long/{b}/random_seed{s}" for b in ("cheetah_dir", "cheetah_vel")
-                 for s in (1, 2))}
+#: trained at commits that are not on main (their code cannot be checked out): kept under
+#: ``not_on_main/``, out of every table and figure of the README
+NOT_ON_MAIN = {*(f"not_on_main/long/{b}/{run}" for b in ("cheetah_dir", "cheetah_vel")
+                 for run in ("random_seed1", "random_seed2", "kshot_seed1_inner_lr-0.1"))}
 
 
-def test_records_kept_under_not_on_main_are_only_those_listed():
+def test_records_kept_under_not_on_main_are_only_those_listed_and_none_is_elsewhere():
     kept = {_name(p) for p in _records() if _name(p).startswith("not_on_main/")}
     assert kept <= NOT_ON_MAIN
+    assert all(name.startswith("not_on_main/") for name in NOT_ON_MAIN)
 
 
 def _records() -> list[Path]:
