@@ -235,7 +235,7 @@ def default_config():
     embed_dim = _p.get("embed_dim", 32)  # transition embedding size
     encoder_forget_bias = _p.get("encoder_forget_bias", 0.0)  # initial LSTM forget-gate bias
     eval_every = _p.get("eval_every", 10)  # evaluate on the meta-test tasks every E iterations
-    n_eval_tasks = _p.get("n_eval_tasks", 8)  # held-out tasks per evaluation
+    n_eval_tasks = _p.get("n_eval_tasks", 8)  # meta-test tasks per evaluation
     eval_deterministic = True  # test phase of evaluations acts with the mean action
     checkpoint_every = _p.get("checkpoint_every", 10)  # atomic checkpoint every M iterations
     checkpoint_dir = None  # None: the file observer's run directory (no checkpoints without one)

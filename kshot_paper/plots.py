@@ -3,7 +3,7 @@
 * :func:`fig2_nav2d_learning_curve` — Fig. 2: test-phase return vs environment steps on the 2D
   navigation task, seeds as a band, the max score as a line, the references beside it.
 * :func:`fig3_nav2d_exploration` — Fig. 3: the K trial trajectories and the test trajectory on
-  held-out tasks, the four goals (the task's highlighted), the zero-reward area, the quadrants.
+  meta-test tasks, the four goals (the task's highlighted), the zero-reward area, the quadrants.
 * :func:`fig4_benchmark` — one panel of Fig. 4 for a MuJoCo benchmark (quick preset).
 * :func:`fig4_long` — Fig. 4 at 500 k env steps: a panel per MuJoCo benchmark, PEARL's own
   5 seeds as a band, its reimplementation dashed, MAML, ProMP and RL²'s finals as lines and
@@ -104,7 +104,7 @@ def fig2_nav2d_learning_curve(records: list[Record], max_score: float):
 
 
 def fig3_nav2d_exploration(record: Record, n_tasks: int = 4):
-    """Trial trajectories (one colour each) and the test trajectory (black) per held-out task."""
+    """Trial trajectories (one colour each) and the test trajectory (black) per meta-test task."""
     sns.set_theme(style="white")
     trajs = (record.trajectories or [])[:n_tasks]
     fig, axes = plt.subplots(1, max(len(trajs), 1), figsize=(3.3 * max(len(trajs), 1), 3.5),
@@ -133,7 +133,7 @@ def fig3_nav2d_exploration(record: Record, n_tasks: int = 4):
         # below the panel: inside it would hide the paths to a lower corner
         ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2,
                   frameon=False)
-    fig.suptitle(f"{record.label}: trial phase and test phase on held-out tasks "
+    fig.suptitle(f"{record.label}: trial phase and test phase on meta-test tasks "
                  f"(run {record.run_id})", fontsize=10)
     fig.tight_layout()
     return fig
@@ -378,7 +378,7 @@ def adaptation_effect_figure(effects_df, budgets: dict[str, str] | None = None):
 def critic_check_figure(records: list[Record], window: int = 25, title: str | None = None):
     """The critic check of each seed: Q of the actions taken on the test states
     (``critic/q_test``) against the soft return they earned (``critic/return_test``), and the
-    test-phase return on the held-out tasks. A Q that climbs away from the return is the
+    test-phase return on the meta-test tasks. A Q that climbs away from the return is the
     critic being exploited. Curves are running means over ``window`` iterations."""
     sns.set_theme(style="whitegrid")
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
@@ -399,7 +399,7 @@ def critic_check_figure(records: list[Record], window: int = 25, title: str | No
     left.set_title("critic check: Q of the taken actions vs the return earned", fontsize=10)
     left.legend(fontsize=7, ncol=2)
     right.set_xlabel("environment steps")
-    right.set_ylabel("test-phase return (held-out tasks)")
+    right.set_ylabel("test-phase return (meta-test tasks)")
     right.set_title(title or (records[0].label if records else ""), fontsize=10)
     right.legend(fontsize=7)
     fig.tight_layout()
