@@ -30,6 +30,7 @@ BENCHMARKS = ("cheetah_dir", "cheetah_vel", "ant_dir")
 CHEETAH_MEASURES = ("x_velocity",)
 ANT_MEASURES = ("x_velocity", "torso_height", "heading")
 DT = 0.05  # seconds per env step on both robots (frame skip × timestep)
+EARLY_STEPS = 20  # the start of an episode (1 s) that shows what the policy assumes of the task
 ARTIFACT = "behaviour.json"
 
 
@@ -105,7 +106,11 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
     asks, from one evaluation's :func:`evaluation_measures`:
 
     - direction tasks: ``trial_sign`` (the fraction of trials whose mean x-velocity has the
-      task's sign) and ``test_sign`` (the same for the test episodes);
+      task's sign), ``test_sign`` (the same for the test episodes), and ``trial1_early`` and
+      ``test_early``: the x-velocity in the task's direction (m/s) over the first
+      :data:`EARLY_STEPS` steps of trial 1 and of the test episode, averaged over the tasks. The
+      first trial starts knowing nothing of the task; a test that starts faster the task's
+      way than trial 1 did carries the direction over from the trials;
     - cheetah_vel: ``trial_corr`` (the correlation over tasks of the trials' mean velocity with
       v*) and ``test_error`` (the test episodes' mean |v − v*|, per step).
     """
@@ -121,8 +126,10 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
         err = np.nanmean(np.abs(v[:, -1] - target[:, None]))
         return {"trial_corr": corr, "test_error": float(err)}
     sign = np.array([_direction(t) for t in tasks])
+    early = np.nanmean(v[:, :, :EARLY_STEPS], axis=2) * sign[:, None]  # the task's way, m/s
     return {"trial_sign": float(np.mean(np.sign(trials) == sign[:, None])),
-            "test_sign": float(np.mean(np.sign(test) == sign))}
+            "test_sign": float(np.mean(np.sign(test) == sign)),
+            "trial1_early": float(np.mean(early[:, 0])), "test_early": float(np.mean(early[:, -1]))}
 
 
 def measures_table(records, benchmark: str, steps: str | None = None):

@@ -127,12 +127,15 @@ def _evaluation(tasks, velocities):
 
 
 def test_direction_measures_count_the_trials_and_tests_that_go_the_tasks_way():
-    steps = np.ones(10)
-    # task +1: trials go +, −; test +.  task −1 (Ant's θ = π): trials −, −; test +.
-    v = [[steps, -steps, steps], [-steps, -steps, steps]]
+    early, late = behaviour.EARLY_STEPS, 10
+    one = np.ones(early + late)
+    slow_start = np.r_[np.zeros(early), np.full(late, 3.0)]  # mean +1, nothing early
+    # task +1: trials go +, −; test + at 2.  task −1 (Ant's θ = π): trials −, −; test + at 0.5.
+    v = [[slow_start, -one, 2 * one], [-one, -one, 0.5 * one]]
     for tasks in ([{"direction": 1}, {"direction": -1}], [{"angle": 0.0}, {"angle": np.pi}]):
         m = behaviour.measures("cheetah_dir", _evaluation(tasks, v))
-        assert m == {"trial_sign": 0.75, "test_sign": 0.5}
+        assert m == pytest.approx({"trial_sign": 0.75, "test_sign": 0.5,
+                                   "trial1_early": (0 + 1) / 2, "test_early": (2 - 0.5) / 2})
 
 
 def test_velocity_measures_correlate_the_trials_with_the_target_and_score_the_test():
