@@ -136,9 +136,9 @@ def measures_table(records, benchmark: str, steps: str | None = None):
     """:func:`measures` per method, the seed the unit: one value per seed (its evaluation at
     ``steps`` env steps, default its last kept one), then per method the mean over the seeds,
     the 95 % t interval of that mean (for a fraction, cut to [0, 1]) and n. Methods in the
-    records' order; records without ``behaviour.json`` are left out. Columns: ``method``,
-    ``n``, and per measure ``<measure>`` (the mean), ``<measure>_low``, ``<measure>_high``
-    and ``<measure>_seeds`` (seed: value)."""
+    order of :data:`kshot_paper.records.TABLE_ORDER`; records without ``behaviour.json`` are
+    left out. Columns: ``method``, ``n``, and per measure ``<measure>`` (the mean),
+    ``<measure>_low``, ``<measure>_high`` and ``<measure>_seeds`` (seed: value)."""
     import pandas as pd
 
     from kshot_paper.effects import t_interval
@@ -154,8 +154,11 @@ def measures_table(records, benchmark: str, steps: str | None = None):
                              f"{sorted(rec.behaviour, key=int)}")
         per_method.setdefault(rec.label, []).append(
             (rec.config.get("seed"), measures(benchmark, rec.behaviour[key])))
+    from kshot_paper.records import table_rank
+
+    rank = {rec.label: (table_rank(rec.config), rec.label) for rec in records}
     rows = []
-    for label, seeds in per_method.items():
+    for label, seeds in sorted(per_method.items(), key=lambda item: rank[item[0]]):
         row = {"method": label, "n": len(seeds)}
         for name in seeds[0][1]:
             values = np.array([m[name] for _, m in seeds], float)
@@ -180,8 +183,9 @@ def measures_markdown(table) -> str:
         cells = []
         for n in names:
             low, high = row[f"{n}_low"], row[f"{n}_high"]
-            cells.append(f"{row[n]:.2f}" if np.isnan(low) else
-                         f"{row[n]:.2f} [{low:.2f}, {high:.2f}]")
+            cell = (f"{row[n]:.2f}" if np.isnan(low) else
+                    f"{row[n]:.2f} [{low:.2f}, {high:.2f}]")
+            cells.append(cell.replace("-", "−"))
         lines.append(f"| {row['method']} | {row['n']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -16,11 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from kshot_paper.records import METHOD_NAMES, Record, load_records, unique_configs
+from kshot_paper.records import TABLE_ORDER as ORDER
 
 MUJOCO = ("cheetah_dir", "cheetah_vel", "ant_dir")
-#: the rows' order: the method beside context only, then the other adaptation and the references
-ORDER = (("kshot", "reparam"), ("kshot", "none"), ("kshot", "score"), ("oracle", "none"),
-         ("random", "none"))
 
 
 def _label(key: tuple[str, str], recs: list[Record]) -> str:

@@ -32,6 +32,16 @@ METHOD_NAMES: dict[tuple[str, str], tuple[str, str]] = {
     ("random", "none"): ("random", "random"),
 }
 METHOD_LABELS = {key: label for key, (label, _) in METHOD_NAMES.items()}
+#: the results tables' row order: the method beside context only, then the other adaptation
+#: and the references
+TABLE_ORDER = (("kshot", "reparam"), ("kshot", "none"), ("kshot", "score"), ("oracle", "none"),
+               ("random", "none"))
+
+
+def table_rank(config: dict) -> int:
+    """A run's place in :data:`TABLE_ORDER` (anything else after it)."""
+    key = (config.get("method", "kshot"), config.get("adaptation", "reparam"))
+    return TABLE_ORDER.index(key) if key in TABLE_ORDER else len(TABLE_ORDER)
 SHORT_LABELS = {key: short for key, (_, short) in METHOD_NAMES.items()}
 
 
