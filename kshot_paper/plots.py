@@ -424,7 +424,9 @@ def draw_figures(benchmark: str, records: list[Record], figures_dir: str | Path,
 
     nav2d: Fig. 2, one Fig. 3 per method in :data:`FIG3_METHODS` that has a record (drawn
     from its lowest seed), and the method's critic check where its records log one; MuJoCo:
-    its Fig. 4 panel (``fig4_<benchmark>_long`` / ``_strong`` for those presets' records).
+    its Fig. 4 panel (``fig4_<benchmark>_long`` / ``_strong`` for those presets' records) and,
+    where the records keep ``behaviour.json``, ``behaviour_<benchmark>`` (same suffix; rows:
+    :func:`behaviour_rows`).
     """
     written: list[Path] = []
     if not records:
