@@ -30,6 +30,8 @@ BENCHMARKS = ("cheetah_dir", "cheetah_vel", "ant_dir")
 CHEETAH_MEASURES = ("x_velocity",)
 ANT_MEASURES = ("x_velocity", "torso_height", "heading")
 DT = 0.05  # seconds per env step on both robots (frame skip × timestep)
+#: the measures that cannot leave a range (fractions, a correlation), for their intervals
+BOUNDS = {"trial_sign": (0.0, 1.0), "test_sign": (0.0, 1.0), "trial_corr": (-1.0, 1.0)}
 EARLY_STEPS = 20  # the start of an episode (1 s) that shows what the policy assumes of the task
 ARTIFACT = "behaviour.json"
 
@@ -135,7 +137,7 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
 def measures_table(records, benchmark: str, steps: str | None = None):
     """:func:`measures` per method, the seed the unit: one value per seed (its evaluation at
     ``steps`` env steps, default its last kept one), then per method the mean over the seeds,
-    the 95 % t interval of that mean (for a fraction, cut to [0, 1]) and n. Methods in the
+    the 95 % t interval of that mean (cut to the range of :data:`BOUNDS`) and n. Methods in the
     order of :data:`kshot_paper.records.TABLE_ORDER`; records without ``behaviour.json`` are
     left out. Columns: ``method``, ``n``, and per measure ``<measure>`` (the mean),
     ``<measure>_low``, ``<measure>_high`` and ``<measure>_seeds`` (seed: value)."""
@@ -164,8 +166,8 @@ def measures_table(records, benchmark: str, steps: str | None = None):
             values = np.array([m[name] for _, m in seeds], float)
             row[name] = float(values.mean())
             low, high = t_interval(values)
-            if name.endswith("_sign"):  # a fraction: its interval stays inside [0, 1]
-                low, high = max(low, 0.0), min(high, 1.0)
+            if name in BOUNDS:  # a fraction or a correlation: its interval stays in range
+                low, high = max(low, BOUNDS[name][0]), min(high, BOUNDS[name][1])
             row[f"{name}_low"], row[f"{name}_high"] = low, high
             row[f"{name}_seeds"] = {s: round(float(m[name]), 3) for s, m in seeds}
         rows.append(row)
