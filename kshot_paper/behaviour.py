@@ -31,7 +31,8 @@ CHEETAH_MEASURES = ("x_velocity",)
 ANT_MEASURES = ("x_velocity", "torso_height", "heading")
 DT = 0.05  # seconds per env step on both robots (frame skip × timestep)
 #: the measures that cannot leave a range (fractions, a correlation), for their intervals
-BOUNDS = {"trial_sign": (0.0, 1.0), "test_sign": (0.0, 1.0), "trial_corr": (-1.0, 1.0)}
+BOUNDS = {"trial_sign": (0.0, 1.0), "test_sign": (0.0, 1.0), "trial_corr": (-1.0, 1.0),
+          "trial_full": (0.0, 1.0), "test_full": (0.0, 1.0)}
 EARLY_STEPS = 20  # the start of an episode (1 s) that shows what the policy assumes of the task
 ARTIFACT = "behaviour.json"
 
@@ -113,6 +114,8 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
       :data:`EARLY_STEPS` steps of trial 1 and of the test episode, averaged over the tasks. The
       first trial starts knowing nothing of the task; a test that starts faster the task's
       way than trial 1 did carries the direction over from the trials;
+    - ant_dir, besides: ``trial_full`` and ``test_full``, the fraction of trials (test
+      episodes) that ran the whole horizon, the body never leaving the healthy height range;
     - cheetah_vel: ``trial_corr`` (the correlation over tasks of the trials' mean velocity with
       v*) and ``test_error`` (the test episodes' mean |v − v*|, per step).
     """
@@ -129,9 +132,13 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
         return {"trial_corr": corr, "test_error": float(err)}
     sign = np.array([_direction(t) for t in tasks])
     early = np.nanmean(v[:, :, :EARLY_STEPS], axis=2) * sign[:, None]  # the task's way, m/s
-    return {"trial_sign": float(np.mean(np.sign(trials) == sign[:, None])),
-            "test_sign": float(np.mean(np.sign(test) == sign)),
-            "trial1_early": float(np.mean(early[:, 0])), "test_early": float(np.mean(early[:, -1]))}
+    out = {"trial_sign": float(np.mean(np.sign(trials) == sign[:, None])),
+           "test_sign": float(np.mean(np.sign(test) == sign)),
+           "trial1_early": float(np.mean(early[:, 0])), "test_early": float(np.mean(early[:, -1]))}
+    if benchmark == "ant_dir":  # an episode that ended early is NaN after its end
+        full = ~np.isnan(v[:, :, -1])
+        out.update(trial_full=float(np.mean(full[:, :-1])), test_full=float(np.mean(full[:, -1])))
+    return out
 
 
 def measures_table(records, benchmark: str, steps: str | None = None):
@@ -144,6 +151,7 @@ def measures_table(records, benchmark: str, steps: str | None = None):
     import pandas as pd
 
     from kshot_paper.effects import t_interval
+    from kshot_paper.records import table_rank
 
     check_benchmark(benchmark)
     per_method: dict[str, list[tuple[int, dict]]] = {}
@@ -156,8 +164,6 @@ def measures_table(records, benchmark: str, steps: str | None = None):
                              f"{sorted(rec.behaviour, key=int)}")
         per_method.setdefault(rec.label, []).append(
             (rec.config.get("seed"), measures(benchmark, rec.behaviour[key])))
-    from kshot_paper.records import table_rank
-
     rank = {rec.label: (table_rank(rec.config), rec.label) for rec in records}
     rows = []
     for label, seeds in sorted(per_method.items(), key=lambda item: rank[item[0]]):

@@ -199,12 +199,25 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
             for k in range(v.shape[1] - 1):
                 ax.plot(v[i, k], color=TRIAL_COLOURS[k], lw=1.0, label=f"trial {k + 1}")
             ax.plot(v[i, -1], color="k", lw=1.6, label="test episode (θ′; the references: θ)")
+            for k in range(v.shape[1]):  # an episode that ended early (Ant: unhealthy): ×
+                ran = np.flatnonzero(~np.isnan(v[i, k]))
+                if len(ran) and ran[-1] < v.shape[2] - 1:
+                    ax.plot(ran[-1], v[i, k, ran[-1]], "x", ms=6, mew=1.5,
+                            color="k" if k == v.shape[1] - 1 else TRIAL_COLOURS[k],
+                            label="episode ended early")
             ax.set_title(f"{label}: {name}", fontsize=9)
             if c == 0:
                 ax.set_ylabel("x-velocity (m/s)")
             if r == len(rows) - 1:
                 ax.set_xlabel("step of the episode")
-    handles, labels = axes[0, 0].get_legend_handles_labels()
+    said = {}  # each label once, from whichever panel has it (an early end: few panels)
+    for ax in axes.flat:
+        for handle, text in zip(*ax.get_legend_handles_labels(), strict=True):
+            said.setdefault(text, handle)
+    if "episode ended early" in said:  # in the legend in no episode's colour
+        said["episode ended early"] = plt.Line2D([], [], color="grey", marker="x", ls="",
+                                                 ms=6, mew=1.5)
+    labels, handles = list(said), list(said.values())
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
                frameon=False, bbox_to_anchor=(0.5, -0.02))
     when = (f"evaluation at {_steps_said(int(key))} env steps" if same

@@ -138,6 +138,16 @@ def test_direction_measures_count_the_trials_and_tests_that_go_the_tasks_way():
                                    "trial1_early": (0 + 1) / 2, "test_early": (2 - 0.5) / 2})
 
 
+def test_ants_measures_count_the_episodes_that_ran_the_whole_horizon():
+    one, ended = np.ones(10), np.r_[np.ones(4), np.full(6, np.nan)]  # fell after 4 steps
+    v = [[one, ended, one], [ended, ended, ended]]
+    tasks = [{"angle": 0.0}, {"angle": np.pi}]
+    m = behaviour.measures("ant_dir", _evaluation(tasks, v))
+    assert m["trial_full"] == pytest.approx(0.25) and m["test_full"] == pytest.approx(0.5)
+    assert m["test_sign"] == pytest.approx(0.5)  # an ended episode's mean is over its steps
+    assert "trial_full" not in behaviour.measures("cheetah_dir", _evaluation(tasks, v))
+
+
 def test_velocity_measures_correlate_the_trials_with_the_target_and_score_the_test():
     targets = [0.5, 1.5, 2.5]
     trial = [np.full(8, t * 2) for t in targets]  # trials follow v* (correlation 1)
@@ -262,6 +272,29 @@ def test_the_behaviour_figure_draws_a_row_per_method_and_a_panel_per_task(benchm
     with pytest.raises(ValueError, match="no record with behaviour measures"):
         plots.behaviour_figure({"x": Record(Path("c"), {}, {}, "COMPLETED",
                                             pd.DataFrame(), None)}, benchmark)
+
+
+def test_the_ants_behaviour_figure_marks_each_episode_that_ended_early(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import pandas as pd
+
+    from kshot_paper import plots
+    from kshot_paper.records import Record
+
+    v = np.ones((2, 3, 20))
+    v[0, 1, 7:] = np.nan  # task 1's trial 2 fell at step 7; every other episode ran 20 steps
+    tasks = [{"angle": 0.0}, {"angle": np.pi}]
+    ev = {"50000": {"tasks": tasks, "x_velocity": behaviour.encode(v)}}
+    rec = Record(Path("a"), {"benchmark": "ant_dir"}, {}, "COMPLETED",
+                 pd.DataFrame(columns=["name", "step", "value"]), None, ev)
+    fig = plots.behaviour_figure({"K-shot": rec}, "ant_dir")
+    marks = [(ax.get_title(), line.get_xdata()[0]) for ax in fig.get_axes()
+             for line in ax.get_lines() if line.get_marker() == "x"]
+    assert marks == [("K-shot: direction +", 6)]  # its last step, in the panel of its task
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "episode ended early" in legend and legend.count("trial 1") == 1
 
 
 def _smoke_run(tmp_path, bench="cheetah_dir", **updates):
