@@ -1,10 +1,11 @@
-"""The README's two quick-preset tables, from the records: ``python -m kshot_paper.quick_tables``.
+"""The README's quick-preset tables, from the records: ``python -m kshot_paper.quick_tables``.
 
 Final test-phase return per method, mean ± std over seeds (n in the table's caption, seeds of
 one config counted once): nav2d's table, then one table with a column per MuJoCo benchmark
 (Ant's column says the env steps its runs made, since its episodes end early). A score-function
-row names its step size β, the value the docs show to matter for eq. (12). A test keeps the
-README's tables equal to what this prints for ``records/quick``.
+row names its step size β, the value the docs show to matter for eq. (12). Then what the
+MuJoCo trials and test episodes do (:func:`behaviour_table`). A test keeps the README's tables
+equal to what this prints for ``records/quick``.
 """
 
 from __future__ import annotations
@@ -72,8 +73,57 @@ def mujoco_table(records: dict[str, list[Record]]) -> str:
     return "\n".join(lines)
 
 
+#: per benchmark, the behaviour measure of the trials and of the test episode the README shows
+#: (:func:`kshot_paper.behaviour.measures`): the sign fractions of the direction tasks, and on
+#: cheetah_vel the trials' correlation with v* and the test's mean |v − v*|
+README_MEASURES = {"cheetah_dir": ("trial_sign", "test_sign"),
+                   "cheetah_vel": ("trial_corr", "test_error"),
+                   "ant_dir": ("trial_sign", "test_sign")}
+#: the methods whose behaviour the README shows: the method and its baseline (the docs show
+#: every method's)
+BEHAVIOUR_METHODS = (("kshot", "reparam"), ("kshot", "none"))
+
+
+def behaviour_table(records: dict[str, list[Record]]) -> str:
+    """What the K trials and the test episode do at the final evaluation, per MuJoCo benchmark
+    (a column each) and method (a row for its trials, one for its test): the mean over seeds of
+    :data:`README_MEASURES` with its 95 % t interval over seeds (cut to the measure's range),
+    n in the row's label, or in the cell where the benchmarks' n differ. A benchmark whose
+    records keep no behaviour shows "—"; no table without any."""
+    from kshot_paper import behaviour
+
+    benches = [b for b in MUJOCO if records.get(b)]
+    tables = {b: behaviour.measures_table(records[b], b) for b in benches}
+    tables = {b: t.set_index("method") for b, t in tables.items() if len(t)}
+    if not tables:
+        return ""
+    lines = ["| mean over seeds [95 % t interval] | " + " | ".join(benches) + " |",
+             "| --- |" + " --- |" * len(benches)]
+    for episodes, which in (("trials", 0), ("test", 1)):
+        for key in BEHAVIOUR_METHODS:
+            label = METHOD_NAMES[key][0]
+            ns = {int(t.loc[label, "n"]) for t in tables.values() if label in t.index}
+            if not ns:
+                continue
+            cells = []
+            for b in benches:
+                if b not in tables or label not in tables[b].index:
+                    cells.append("—")
+                    continue
+                row, name = tables[b].loc[label], README_MEASURES[b][which]
+                low, high = row[f"{name}_low"], row[f"{name}_high"]
+                cell = f"{row[name]:.2f}" + ("" if np.isnan(low) else f" [{low:.2f}, {high:.2f}]")
+                if len(ns) > 1:
+                    cell += f" (n = {int(row['n'])})"
+                cells.append(cell.replace("-", "−"))
+            head = label.split(" (")[0] + (f" (n = {ns.pop()})" if len(ns) == 1 else "")
+            lines.append(f"| {head}, {episodes} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def readme_tables(root: str | Path = "records/quick") -> str:
-    """nav2d's table, a blank line, then the MuJoCo table (either left out without records)."""
+    """nav2d's table, the MuJoCo table, then the MuJoCo behaviour table, a blank line between
+    (each left out without records)."""
     root = Path(root)
 
     def recs(bench: str) -> list[Record]:
@@ -87,6 +137,9 @@ def readme_tables(root: str | Path = "records/quick") -> str:
     mujoco = {b: recs(b) for b in MUJOCO}
     if any(mujoco.values()):
         parts.append(mujoco_table(mujoco))
+        said = behaviour_table(mujoco)
+        if said:
+            parts.append(said)
     return "\n\n".join(parts)
 
 

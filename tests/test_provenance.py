@@ -17,8 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RECORDS = ROOT / "records"
 
 #: trained before ``run.info["code"]`` existed
-NO_COMMIT = {*(f"no_commit/quick/{b}" for b in ("nav2d", "cheetah_dir", "cheetah_vel")),
-             "quick/ant_dir",
+NO_COMMIT = {*(f"no_commit/quick/{b}" for b in ("nav2d", "cheetah_dir", "cheetah_vel", "ant_dir")),
              *(f"no_commit/probes/nav2d/{p}" for p in ("twin_check_s3", "twin_fh_clock_s1"))}
 #: trained at commits that are not on main (their code cannot be checked out): kept under
 #: ``not_on_main/``, out of every table and figure of the README

@@ -2,10 +2,12 @@
 
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
-from kshot_paper import quick_tables
+from kshot_paper import behaviour, quick_tables
 from kshot_paper.records import Record
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +39,46 @@ def test_each_cell_is_the_seed_mean_and_std_with_the_rows_in_the_readmes_order()
     assert lines[2:] == ["| K-shot (reparam, eq. 17) | — | 100.0 |",
                          "| context only (no adaptation) | −12.2 | — |",
                          "| oracle (true task) | — | 50.0 |"]
+
+
+def behaving(bench, method, seed, tasks, velocities, adaptation="reparam"):
+    """A record whose final evaluation's episodes ([task, episode] → one x-velocity for every
+    step; the last episode is the test) move as given."""
+    v = np.repeat(np.asarray(velocities, float)[..., None], 4, axis=2)
+    r = rec(bench, method, adaptation, seed, 0.0)
+    r.behaviour = {"96000": {"tasks": tasks, "x_velocity": behaviour.encode(v)}}
+    return r
+
+
+def test_the_behaviour_table_gives_each_benchmarks_measure_per_method_with_a_seed_t_interval():
+    ways = [{"direction": 1}, {"direction": -1}]
+    # seed 1: the trials and test go the task's way on both tasks; seed 2: only on task +1
+    kshot = [behaving("cheetah_dir", "kshot", 1, ways, [[1, 1, 1], [-1, -1, -1]]),
+             behaving("cheetah_dir", "kshot", 2, ways, [[1, 1, 1], [1, 1, 1]])]
+    speeds = [{"velocity": v} for v in (0.5, 1.0, 2.0)]
+    vel = [behaving("cheetah_vel", "kshot", s, speeds, [[v * s, v, v + 0.5] for v in (0.5, 1, 2)])
+           for s in (1, 2, 3)]  # trials follow v* (correlation 1); tests miss by 0.5 a step
+    slower = [[1.5, 1.5, 2], [1, 1, 1], [0.5, 0.5, 2]]  # trials slow down as v* grows
+    vel.append(behaving("cheetah_vel", "kshot", 1, speeds, slower, adaptation="none"))
+    vel.append(behaving("cheetah_vel", "oracle", 1, speeds, slower, adaptation="none"))
+    corr = f"{np.corrcoef([1.5, 1, 0.5], [0.5, 1, 2])[0, 1]:.2f}".replace("-", "−")
+    silent = [rec("ant_dir", "kshot", "reparam", 1, 9)]  # keeps no behaviour.json
+    lines = quick_tables.behaviour_table({"cheetah_dir": kshot, "cheetah_vel": vel,
+                                          "ant_dir": silent}).splitlines()
+    assert lines[0] == ("| mean over seeds [95 % t interval] | cheetah_dir | cheetah_vel "
+                        "| ant_dir |")
+    half = stats.t.ppf(0.975, 1) * np.std([1.0, 0.5], ddof=1) / np.sqrt(2)
+    assert 0.75 - half < 0 and 0.75 + half > 1  # so a fraction's interval is cut to [0, 1]
+    # n differs between the benchmarks (2, 3): in the cells; ant's records keep no behaviour
+    assert lines[2] == ("| K-shot, trials | 0.75 [0.00, 1.00] (n = 2) | 1.00 [1.00, 1.00] (n = 3) "
+                        "| — |")
+    # context only's one seed: no interval; the oracle's row is left to the docs
+    assert lines[3] == f"| context only (n = 1), trials | — | {corr} | — |"
+    assert lines[4] == ("| K-shot, test | 0.75 [0.00, 1.00] (n = 2) | 0.50 [0.50, 0.50] (n = 3) "
+                        "| — |")
+    assert lines[5] == "| context only (n = 1), test | — | 0.50 | — |"
+    assert len(lines) == 6
+    assert quick_tables.behaviour_table({"ant_dir": silent}) == ""
 
 
 def test_the_readmes_quick_tables_are_the_ones_the_committed_records_give():
