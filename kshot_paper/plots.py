@@ -159,29 +159,36 @@ def _steps_said(steps: int) -> str:
     return f"{steps // 1000} k" if steps >= 1000 else str(steps)
 
 
-def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | None = None,
-                     n_tasks: int = 4):
+def behaviour_figure(records: dict[str, Record | tuple[Record, str]], benchmark: str,
+                     steps: str | None = None, n_tasks: int = 4):
     """Fig. 3's view on MuJoCo: one row per method (``records``: label → record), one panel
     per test task, the K trials (one colour each) and the test episode (black) as x-velocity
     over the episode's steps, the task's target marked (the direction's sign as a grey arrow
     and zero line; cheetah_vel's v* as a dashed line). ``steps`` picks the evaluation (its env
-    steps in ``behaviour.json``; default: the last one)."""
+    steps in ``behaviour.json``; default: the last one); a row given as ``(record, steps)``
+    shows that evaluation (:func:`behaviour_over_training`)."""
     from kshot_paper import behaviour as bh
 
     sns.set_theme(style="whitegrid")
-    rows = [(label, rec) for label, rec in records.items() if rec.behaviour]
+    given = {label: (v if isinstance(v, tuple) else (v, None)) for label, v in records.items()}
+    rows = [(label, rec) for label, (rec, _) in given.items() if rec.behaviour]
     if not rows:
         raise ValueError("no record with behaviour measures (behaviour.json) to draw")
+    for rec, at in given.values():
+        if at is not None and at not in (rec.behaviour or {}):
+            raise ValueError(f"{rec.path} kept no evaluation at {at} env steps; it kept "
+                             f"{sorted(rec.behaviour or {}, key=int)}")
     first = rows[0][1].behaviour
-    key = steps if steps is not None else max(first, key=int)
+    key = given[rows[0][0]][1] or (steps if steps is not None else max(first, key=int))
     picks = _behaviour_tasks(benchmark, first[key]["tasks"], n_tasks)
     fig, axes = plt.subplots(len(rows), len(picks), figsize=(3.4 * len(picks), 2.6 * len(rows)),
                              squeeze=False, sharex=True, sharey=True)
-    keys = [key if key in rec.behaviour else max(rec.behaviour, key=int) for _, rec in rows]
+    keys = [given[label][1] or (key if key in rec.behaviour else max(rec.behaviour, key=int))
+            for label, rec in rows]
     same = len({int(k) // 1000 for k in keys}) == 1  # else each row says its evaluation's env steps
     for r, (label, rec) in enumerate(rows):
         ev = rec.behaviour[keys[r]]
-        if not same:
+        if not same and not label.endswith(_steps_said(int(keys[r]))):
             label = f"{label}, {_steps_said(int(keys[r]))}"
         v = bh.decode(ev["x_velocity"])
         for c, i in enumerate(picks):
@@ -232,6 +239,43 @@ def behaviour_figure(records: dict[str, Record], benchmark: str, steps: str | No
 #: the behaviour figure's rows (config ``method``, ``adaptation``): the method, context only
 #: and the told-task reference
 BEHAVIOUR_METHODS = (("kshot", "reparam"), ("kshot", "none"), ("oracle", "none"))
+
+
+def behaviour_over_training(record: Record, label: str) -> dict[str, tuple[Record, str]]:
+    """:func:`behaviour_figure`'s rows for one run over its training: a row per evaluation its
+    ``behaviour.json`` kept (the first past each milestone and the final one), earliest first,
+    labelled ``label`` and the evaluation's env steps."""
+    if not record.behaviour:
+        raise ValueError(f"{record.path} keeps no behaviour.json")
+    return {f"{label}, {_steps_said(int(k))}": (record, k)
+            for k in sorted(record.behaviour, key=int)}
+
+
+def training_behaviour_figures(records: dict[str, list[Record]], figures_dir: str | Path,
+                               suffix: str = "_long") -> list[Path]:
+    """Per benchmark (``records``: benchmark → its records), ``behaviour_<benchmark><suffix>``:
+    the method's (K-shot, eq. 17) trials and test episodes at each evaluation its run kept
+    (:func:`behaviour_over_training`), from its lowest seed at the preset's step size, else, if
+    only off-preset runs kept them, the lowest seed of those, its β in the label. Benchmarks
+    whose method records keep no behaviour are skipped; returns the files written."""
+    written: list[Path] = []
+    for benchmark, recs in records.items():
+        mine = [r for r in recs if r.behaviour
+                and (r.config.get("method"), r.config.get("adaptation")) == ("kshot", "reparam")
+                and r.config.get("outer_estimator", "critic") == "critic"]
+        if not mine:
+            continue
+        rec = min(mine, key=lambda r: (off_preset_step_size(r.config) is not None,
+                                       r.config.get("seed", 0)))
+        beta = off_preset_step_size(rec.config)
+        label = SHORT_LABELS[("kshot", "reparam")] + (
+            f", β = {beta:g} (off preset)" if beta is not None else "") + (
+            f", seed {rec.config.get('seed')}")
+        fig = behaviour_figure(behaviour_over_training(rec, label), benchmark,
+                               n_tasks=4 if benchmark == "cheetah_vel" else 2)
+        written += save(fig, f"behaviour_{benchmark}{suffix}", figures_dir)
+        plt.close(fig)
+    return written
 
 
 def behaviour_rows(records: list[Record]) -> dict[str, Record]:

@@ -274,6 +274,68 @@ def test_the_behaviour_figure_draws_a_row_per_method_and_a_panel_per_task(benchm
                                             pd.DataFrame(), None)}, benchmark)
 
 
+def test_a_runs_behaviour_over_training_draws_a_row_per_kept_evaluation_in_order():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import pandas as pd
+
+    from kshot_paper import plots
+    from kshot_paper.records import Record
+
+    tasks = [{"direction": 1}, {"direction": -1}]
+    kept = {str(k): {"tasks": tasks, "x_velocity": behaviour.encode(np.full((2, 3, 8), k / 1e5))}
+            for k in (500_000, 100_000, 300_000)}  # as a dict may hold them: not in order
+    rec = Record(Path("a"), {"benchmark": "cheetah_dir"}, {}, "COMPLETED",
+                 pd.DataFrame(columns=["name", "step", "value"]), None, kept)
+    rows = plots.behaviour_over_training(rec, "K-shot, seed 1")
+    assert list(rows) == ["K-shot, seed 1, 100 k", "K-shot, seed 1, 300 k", "K-shot, seed 1, 500 k"]
+    fig = plots.behaviour_figure(rows, "cheetah_dir")
+    axes = fig.get_axes()
+    assert [a.get_title() for a in axes[::2]] == [f"{r}: direction +" for r in rows]
+    # each row draws its own evaluation: the test episode's velocity is its env steps / 100 k
+    assert [a.get_lines()[-1].get_ydata()[0] for a in axes[::2]] == pytest.approx([1, 3, 5])
+    with pytest.raises(ValueError, match="kept no evaluation at 200000 env steps"):
+        plots.behaviour_figure({"x": (rec, "200000")}, "cheetah_dir")
+    with pytest.raises(ValueError, match="keeps no behaviour.json"):
+        plots.behaviour_over_training(Record(Path("b"), {}, {}, "COMPLETED", None, None), "x")
+
+
+def test_the_long_behaviour_figure_takes_the_methods_lowest_seed_at_its_preset_beta_first(
+        tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import pandas as pd
+
+    from kshot_paper import plots
+    from kshot_paper.config import preset_inner_lr
+    from kshot_paper.records import Record
+
+    own = preset_inner_lr("cheetah_dir", "long", "reparam")
+    ev = {"100000": {"tasks": [{"direction": 1}],
+                     "x_velocity": behaviour.encode(np.ones((1, 3, 4)))}}
+
+    def rec(seed, beta, method="kshot", adaptation="reparam"):
+        config = {"benchmark": "cheetah_dir", "preset": "long", "method": method,
+                  "adaptation": adaptation, "inner_lr": beta, "seed": seed}
+        return Record(Path(f"{method}{seed}{beta}"), config, {}, "COMPLETED",
+                      pd.DataFrame(columns=["name", "step", "value"]), None, ev)
+
+    drawn, draw = [], plots.behaviour_figure
+    monkeypatch.setattr(plots, "behaviour_figure",
+                        lambda rows, *a, **k: drawn.append(list(rows)) or draw(rows, *a, **k))
+    off = [rec(3, 0.1), rec(1, 0.1)]
+    paths = plots.training_behaviour_figures({"cheetah_dir": off}, tmp_path)
+    assert [p.name for p in paths] == ["behaviour_cheetah_dir_long.png",
+                                       "behaviour_cheetah_dir_long.pdf"]
+    assert drawn.pop() == ["K-shot (eq. 17), β = 0.1 (off preset), seed 1, 100 k"]
+    plots.training_behaviour_figures({"cheetah_dir": [*off, rec(2, own)]}, tmp_path)
+    assert drawn.pop() == ["K-shot (eq. 17), seed 2, 100 k"]  # the preset's β first
+    assert plots.training_behaviour_figures(
+        {"cheetah_dir": [rec(1, own, "oracle", "none")]}, tmp_path) == []  # no method record
+
+
 def test_the_ants_behaviour_figure_marks_each_episode_that_ended_early(tmp_path):
     import matplotlib
 
