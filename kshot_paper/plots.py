@@ -70,13 +70,14 @@ def learning_curves(records: list[Record], ax, metric: str = "test/return"):
     for method in order:
         part = df[df.method == method]
         colour = METHOD_COLOURS.get(method.split(", β = ")[0], "grey")
-        style = "-." if ", β = " in method else "-"
+        variant = ", β = " in method
+        style = "-." if variant else "-"  # without markers, so that the dash-dots show
         for _, seed in part.groupby("run_id"):
             ax.plot(seed.env_steps, seed.value, color=colour, lw=0.6, alpha=0.35, ls=style)
         stats_ = part.groupby("env_steps").value.agg(["mean", "std", "count"])
         n = part.run_id.nunique()
-        ax.plot(stats_.index, stats_["mean"], color=colour, lw=1.8, ls=style, marker="o",
-                markersize=2.5, label=f"{method} (n = {n})")
+        ax.plot(stats_.index, stats_["mean"], color=colour, lw=1.8, ls=style,
+                marker=None if variant else "o", markersize=2.5, label=f"{method} (n = {n})")
         if n > 1:
             ax.fill_between(stats_.index, stats_["mean"] - stats_["std"],
                             stats_["mean"] + stats_["std"], color=colour, alpha=0.15, lw=0)
@@ -212,7 +213,8 @@ def behaviour_figure(records: dict[str, Record | tuple[Record, str]], benchmark:
                     ax.plot(ran[-1], v[i, k, ran[-1]], "x", ms=6, mew=1.5,
                             color="k" if k == v.shape[1] - 1 else TRIAL_COLOURS[k],
                             label="episode ended early")
-            ax.set_title(f"{label}: {name}", fontsize=9)
+            title = f"{label}: {name}"
+            ax.set_title(title if len(title) <= 48 else f"{label}\n{name}", fontsize=9)
             if c == 0:
                 ax.set_ylabel("x-velocity (m/s)")
             if r == len(rows) - 1:

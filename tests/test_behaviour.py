@@ -295,6 +295,9 @@ def test_a_runs_behaviour_over_training_draws_a_row_per_kept_evaluation_in_order
     assert [a.get_title() for a in axes[::2]] == [f"{r}: direction +" for r in rows]
     # each row draws its own evaluation: the test episode's velocity is its env steps / 100 k
     assert [a.get_lines()[-1].get_ydata()[0] for a in axes[::2]] == pytest.approx([1, 3, 5])
+    long = plots.behaviour_over_training(rec, "K-shot (eq. 17), β = 0.1 (off preset), seed 1")
+    titles = [a.get_title() for a in plots.behaviour_figure(long, "cheetah_dir").get_axes()]
+    assert titles[0] == "K-shot (eq. 17), β = 0.1 (off preset), seed 1, 100 k\ndirection +"
     with pytest.raises(ValueError, match="kept no evaluation at 200000 env steps"):
         plots.behaviour_figure({"x": (rec, "200000")}, "cheetah_dir")
     with pytest.raises(ValueError, match="keeps no behaviour.json"):

@@ -220,6 +220,12 @@ def test_runs_at_another_step_size_get_their_own_effect_row_and_theta_line():
     assert fig.axes[3].get_title() == "not compared: context only has no step size"
 
     fig = plots.fig4_long({"cheetah_dir": recs})
+    lines = {ln.get_label(): ln for ln in fig.axes[0].get_lines()}
+    variant, own = lines["K-shot (reparam, eq. 17), β = 0.1 (n = 1)"], lines[
+        "K-shot (reparam, eq. 17) (n = 1)"]
+    assert variant.get_color() == own.get_color()  # one colour per method, a style per variant
+    assert (variant.get_linestyle(), variant.get_marker()) == ("-.", "None")
+    assert (own.get_linestyle(), own.get_marker()) == ("-", "o")
     theta = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":"]
     assert [ln.get_label() for ln in theta] == ["K-shot: θ before the step (mean, n = 1)"]
     assert list(theta[0].get_ydata()) == [0.0, 4.0]  # the preset's run alone, not a mean

@@ -1,10 +1,9 @@
 """Every committed record names the code that trained it: a commit on main, from a clean tree.
 
 Two groups are older than that rule and are listed here by name, so a new record cannot join
-them unnoticed: the quick records and two nav2d probes were trained before records named their
-commit; six long records name commits that never reached main and are kept under
-``records/not_on_main/`` (the four random ones were rerun from main; the two at β = 0.1, a
-step size off the long preset, were not).
+them unnoticed: the first quick records and two nav2d probes were trained before records named
+their commit (each was rerun from main); six long records name commits that never reached main
+and are kept under ``records/not_on_main/`` (each was rerun from main into ``records/long/``).
 """
 
 import json
