@@ -87,3 +87,30 @@ def test_every_committed_record_with_checksums_matches_them():
     sealed = [d for d in _records() if (d / CHECKSUMS).exists()]
     for run_dir in sealed:
         verify_checksums(run_dir)
+
+
+def test_a_long_record_reruns_from_main_bit_for_bit():
+    """The probe reran the long preset's K-shot cheetah_dir seed 1 from main up to 100 k env
+    steps (``max_env_steps`` only ends a run): every value it logged at a step the committed
+    record logged is the committed value, exactly."""
+    probe = RECORDS / "probes" / "reproducibility" / "cheetah_dir" / "kshot_seed1_to_100k"
+    rerun = json.loads((probe / "metrics.json").read_text())
+    first = json.loads((RECORDS / "long" / "cheetah_dir" / "kshot_seed1" / "metrics.json")
+                       .read_text())
+    config = json.loads((probe / "config.json").read_text())
+    committed = json.loads((RECORDS / "long" / "cheetah_dir" / "kshot_seed1" / "config.json")
+                           .read_text())
+    same = [k for k in committed if k not in ("max_env_steps", "progress")]
+    assert {k: config[k] for k in same} == {k: committed[k] for k in same}
+    assert {k: config[k] for k in set(config) - set(committed)} == {  # added since: all off
+        "batch_transitions": 0, "critic_dropout": 0.0, "critic_layer_norm": False,
+        "encoder_every": 1}
+    compared = 0
+    for name, logged in rerun.items():
+        at = dict(zip(first[name]["steps"], first[name]["values"], strict=True))
+        for step, value in zip(logged["steps"], logged["values"], strict=True):
+            if step in at:
+                assert value == at[step], (name, step)
+                compared += 1
+    assert compared > 1000 and max(rerun["test/return"]["steps"]) >= 100_000
+
