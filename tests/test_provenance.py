@@ -89,17 +89,21 @@ def test_every_committed_record_with_checksums_matches_them():
         verify_checksums(run_dir)
 
 
-def test_a_long_record_reruns_from_main_bit_for_bit():
-    """The probe reran the long preset's K-shot cheetah_dir seed 1 from main up to 100 k env
-    steps (``max_env_steps`` only ends a run): every value it logged at a step the committed
-    record logged is the committed value, exactly."""
-    probe = RECORDS / "probes" / "reproducibility" / "cheetah_dir" / "kshot_seed1_to_100k"
+REPRODUCED = sorted(p.parent.name for p in
+                    (RECORDS / "probes" / "reproducibility").glob("*/kshot_seed1_to_100k"))
+
+
+@pytest.mark.parametrize("benchmark", REPRODUCED)
+def test_a_long_record_reruns_from_main_bit_for_bit(benchmark):
+    """The probes reran the long preset's K-shot seed 1 from main up to 100 k env steps
+    (``max_env_steps`` only ends a run): every value one logged at a step the committed record
+    logged is the committed value, exactly."""
+    probe = RECORDS / "probes" / "reproducibility" / benchmark / "kshot_seed1_to_100k"
+    committed_dir = RECORDS / "long" / benchmark / "kshot_seed1"
     rerun = json.loads((probe / "metrics.json").read_text())
-    first = json.loads((RECORDS / "long" / "cheetah_dir" / "kshot_seed1" / "metrics.json")
-                       .read_text())
+    first = json.loads((committed_dir / "metrics.json").read_text())
     config = json.loads((probe / "config.json").read_text())
-    committed = json.loads((RECORDS / "long" / "cheetah_dir" / "kshot_seed1" / "config.json")
-                           .read_text())
+    committed = json.loads((committed_dir / "config.json").read_text())
     same = [k for k in committed if k not in ("max_env_steps", "progress")]
     assert {k: config[k] for k in same} == {k: committed[k] for k in same}
     assert {k: config[k] for k in set(config) - set(committed)} == {  # added since: all off
@@ -114,3 +118,6 @@ def test_a_long_record_reruns_from_main_bit_for_bit():
                 compared += 1
     assert compared > 1000 and max(rerun["test/return"]["steps"]) >= 100_000
 
+
+def test_the_reproducibility_probes_cover_the_cheetah():
+    assert "cheetah_dir" in REPRODUCED
