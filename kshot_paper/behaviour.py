@@ -144,20 +144,19 @@ def measures(benchmark: str, evaluation: dict) -> dict[str, float]:
 def measures_table(records, benchmark: str, steps: str | None = None):
     """:func:`measures` per method, the seed the unit: one value per seed (its evaluation at
     ``steps`` env steps, default its last kept one), then per method the mean over the seeds,
-    the 95 % t interval of that mean (cut to the range of :data:`BOUNDS`) and n. Methods in the
+    the 95 % t interval of that mean (cut to the range of :data:`BOUNDS`) and n, a seed's
+    second record of one config counted once (as the return tables do). Methods in the
     order of :data:`kshot_paper.records.TABLE_ORDER`; records without ``behaviour.json`` are
     left out. Columns: ``method``, ``n``, and per measure ``<measure>`` (the mean),
     ``<measure>_low``, ``<measure>_high`` and ``<measure>_seeds`` (seed: value)."""
     import pandas as pd
 
     from kshot_paper.effects import t_interval
-    from kshot_paper.records import table_rank
+    from kshot_paper.records import table_rank, unique_configs
 
     check_benchmark(benchmark)
     per_method: dict[str, list[tuple[int, dict]]] = {}
-    for rec in records:
-        if not rec.behaviour:
-            continue
+    for rec in unique_configs([r for r in records if r.behaviour]):  # a seed counts once
         key = steps if steps is not None else max(rec.behaviour, key=int)
         if key not in rec.behaviour:
             raise ValueError(f"{rec.path} kept no evaluation at {key} env steps; it kept "
